@@ -1,0 +1,1 @@
+//! Replay memories for continual place recognition: naive FIFO, multi-stage bank, balanced pair memory. No tensor dependency.

@@ -1,0 +1,1 @@
+//! Continual-learning regularizers: RMAS, MAS, PKD, RKD, AKD, KD, EWC, SI.

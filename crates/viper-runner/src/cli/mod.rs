@@ -1,0 +1,3 @@
+//! One module per subcommand group; each exposes an `Args` type and `run(args)`.
+
+pub mod metrics;

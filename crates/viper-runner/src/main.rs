@@ -1,0 +1,35 @@
+//! `viper`: the command-line face of viper-rs. Each subcommand group lives in its own
+//! module under `cli/`; this file only parses and dispatches.
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+mod cli;
+
+#[derive(Parser)]
+#[command(name = "viper", version, about = "Visual incremental place recognition (VIPeR) and its baselines")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Place-recognition and continual-learning metrics on .npy / JSON inputs.
+    Metrics(cli::metrics::MetricsArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Metrics(args) => cli::metrics::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            // One line, the whole context chain: callers (scripts, xtask) parse stderr.
+            eprintln!("viper: error: {err:#}");
+            ExitCode::from(2)
+        }
+    }
+}

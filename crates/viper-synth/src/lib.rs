@@ -1,0 +1,1 @@
+//! Procedural benchmark worlds written in the RobotCar, Nordland and TartanAir formats.

@@ -1,0 +1,26 @@
+//! `cargo xtask <task>`: project chores written in Rust instead of shell scripts
+//! (the rust-analyzer convention). Each task lives in its own module.
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "xtask", about = "viper-rs project tasks")]
+struct Cli {
+    #[command(subcommand)]
+    task: Task,
+}
+
+#[derive(Subcommand)]
+enum Task {
+    /// Placeholder until the first task lands.
+    Hello,
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().task {
+        Task::Hello => {
+            println!("xtask ready");
+            Ok(())
+        }
+    }
+}
