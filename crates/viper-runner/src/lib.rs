@@ -1,1 +1,12 @@
 //! The continual trainer behind `viper train` and the shared pieces of the `viper` CLI.
+//!
+//! * [`method`]: methods as data (memory, miner, triplet shape, regularizers, optimizer).
+//! * [`optim`]: SGD with momentum, PyTorch semantics (candle-nn's SGD has no momentum).
+//! * [`run`]: run identity and hash, run directory layout, `result.json` schema.
+//! * [`atomic`]: atomic file writes for results and checkpoints.
+#![warn(missing_docs)]
+
+pub mod atomic;
+pub mod method;
+pub mod optim;
+pub mod run;

@@ -1,0 +1,432 @@
+//! Methods as data: a method is a replay memory, a tuple miner, a triplet shape, a list of
+//! weighted regularizer terms and an optimizer, read from a TOML file (`configs/methods/*.toml`).
+//!
+//! The shipped configs are embedded in the binary ([`builtin`]), so `--method viper` works from
+//! any directory; `--method path/to/file.toml` reads a user file.
+
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use serde::{Deserialize, Serialize};
+
+use crate::optim::SgdConfig;
+
+/// One method: everything that distinguishes VIPeR from its baselines.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MethodConfig {
+    /// Short name (`viper`, `airloop`, ...), used in tables and run directory names.
+    pub name: String,
+    /// One line for humans.
+    #[serde(default)]
+    pub description: String,
+    /// Replay memory.
+    pub memory: MemoryConfig,
+    /// How the triplet entering the loss is chosen among the sampled candidates.
+    pub miner: MinerConfig,
+    /// How many anchors, positives and negatives are sampled per step.
+    pub triplet: TripletShape,
+    /// Weighted continual-learning terms added to the triplet loss.
+    #[serde(default)]
+    pub regularizers: Vec<RegularizerConfig>,
+    /// SGD hyper-parameters.
+    pub optimizer: SgdConfig,
+}
+
+/// Replay memory kinds (PROTOCOL.md, Training).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum MemoryConfig {
+    /// One FIFO of the current environment, reset per environment (AirLoop).
+    NaiveQueue {
+        /// Frames held.
+        capacity: usize,
+    },
+    /// VIPeR's sensory → working → long-term bank.
+    MultiStage {
+        /// Sensory FIFO size l_sn.
+        sensory: usize,
+        /// Working memory size l_wk (reservoir sampling).
+        working: usize,
+        /// Long-term memory size l_lt.
+        long_term: usize,
+        /// Fraction ω of long-term slots replaced at each environment switch.
+        omega: f64,
+    },
+    /// InCloud: the naive queue for the current environment plus K positive pairs balanced over
+    /// past environments.
+    Incloud {
+        /// Frames held in the current-environment queue.
+        capacity: usize,
+        /// Total number of stored positive pairs K.
+        pairs: usize,
+    },
+}
+
+/// Miner kinds (PROTOCOL.md, Training; viper-mining).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum MinerConfig {
+    /// Uniform choice among the sampled candidates.
+    Random,
+    /// The hardest negative among the sampled `triplet.negatives` candidates.
+    Hard,
+    /// VIPeR's ΔL controller over the negative (and positive) rank.
+    Adaptive {
+        /// T_d: a loss increase above this makes mining easier.
+        easier_threshold: f64,
+        /// T_e: a loss decrease above this makes mining harder.
+        harder_threshold: f64,
+    },
+    /// Approximation of smart mining (Harwood et al.): drive the active-triplet fraction.
+    Smart {
+        /// Target fraction of triplets with a positive loss.
+        target_active: f64,
+    },
+}
+
+/// Sampled tuple shape per step: `anchors · (1 + positives + negatives)` images.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TripletShape {
+    /// Anchors per step.
+    pub anchors: usize,
+    /// Positive candidates per anchor.
+    pub positives: usize,
+    /// Negative candidates per anchor.
+    pub negatives: usize,
+    /// Triplet margin on cosine similarity.
+    #[serde(default = "default_margin")]
+    pub margin: f64,
+}
+
+fn default_margin() -> f64 {
+    1.0
+}
+
+impl TripletShape {
+    /// Images in one forward pass.
+    pub fn images_per_step(&self) -> usize {
+        self.anchors * (1 + self.positives + self.negatives)
+    }
+}
+
+/// One regularizer term and its weight λ.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum RegularizerConfig {
+    /// Relational memory-aware synapses.
+    Rmas {
+        /// λ.
+        weight: f64,
+        /// `"abs"` (default, official code) or `"squared"`.
+        #[serde(default = "default_importance")]
+        importance: String,
+    },
+    /// Probabilistic knowledge distillation (VIPeR).
+    Pkd {
+        /// λ.
+        weight: f64,
+        /// `"paper"` (H/√d, default) or `"official"` (0.01/32).
+        #[serde(default = "default_pkd_scale")]
+        scale: String,
+    },
+    /// Relational knowledge distillation (AirLoop).
+    Rkd {
+        /// λ.
+        weight: f64,
+    },
+    /// Angular knowledge distillation (InCloud).
+    Akd {
+        /// λ.
+        weight: f64,
+        /// Margin on the angle tensor.
+        margin: f64,
+    },
+    /// Elastic weight consolidation.
+    Ewc {
+        /// λ.
+        weight: f64,
+    },
+    /// Synaptic intelligence.
+    Si {
+        /// c.
+        weight: f64,
+        /// Damping ξ.
+        xi: f64,
+    },
+}
+
+fn default_importance() -> String {
+    "abs".into()
+}
+fn default_pkd_scale() -> String {
+    "paper".into()
+}
+
+impl RegularizerConfig {
+    /// The term's name as in tables and logs.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Rmas { .. } => "rmas",
+            Self::Pkd { .. } => "pkd",
+            Self::Rkd { .. } => "rkd",
+            Self::Akd { .. } => "akd",
+            Self::Ewc { .. } => "ewc",
+            Self::Si { .. } => "si",
+        }
+    }
+
+    /// λ.
+    pub fn weight(&self) -> f64 {
+        match self {
+            Self::Rmas { weight, .. }
+            | Self::Pkd { weight, .. }
+            | Self::Rkd { weight }
+            | Self::Akd { weight, .. }
+            | Self::Ewc { weight }
+            | Self::Si { weight, .. } => *weight,
+        }
+    }
+}
+
+/// Method names shipped in `configs/methods/`, in Table I / Table III order.
+pub const BUILTIN_METHODS: &[&str] = &[
+    "finetune",
+    "ewc",
+    "si",
+    "airloop",
+    "incloud",
+    "viper",
+    "viper-random",
+    "viper-hard5",
+    "viper-hard10",
+    "viper-smart",
+    "viper-naive-queue",
+    "viper-rkd",
+    "viper-akd",
+];
+
+macro_rules! builtin_text {
+    ($($name:literal),*) => {
+        fn builtin_text(name: &str) -> Option<&'static str> {
+            match name {
+                $($name => Some(include_str!(concat!("../../../configs/methods/", $name, ".toml"))),)*
+                _ => None,
+            }
+        }
+    };
+}
+builtin_text!(
+    "finetune",
+    "ewc",
+    "si",
+    "airloop",
+    "incloud",
+    "viper",
+    "viper-random",
+    "viper-hard5",
+    "viper-hard10",
+    "viper-smart",
+    "viper-naive-queue",
+    "viper-rkd",
+    "viper-akd"
+);
+
+/// A shipped method by name.
+pub fn builtin(name: &str) -> anyhow::Result<MethodConfig> {
+    let Some(text) = builtin_text(name) else {
+        bail!(
+            "unknown method {name:?}; built-in methods: {} (or give a path to a .toml file)",
+            BUILTIN_METHODS.join(", ")
+        );
+    };
+    parse(text, &format!("configs/methods/{name}.toml"))
+}
+
+/// Resolves `--method`: a built-in name, or a path to a TOML file when it ends in `.toml`.
+pub fn resolve(spec: &str) -> anyhow::Result<MethodConfig> {
+    if spec.ends_with(".toml") {
+        load(Path::new(spec))
+    } else {
+        builtin(spec)
+    }
+}
+
+/// Reads and validates a method file.
+pub fn load(path: &Path) -> anyhow::Result<MethodConfig> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading method config {}", path.display()))?;
+    parse(&text, &path.display().to_string())
+}
+
+/// Parses and validates method TOML; `origin` names the source in errors.
+pub fn parse(text: &str, origin: &str) -> anyhow::Result<MethodConfig> {
+    // toml's message carries the line, column and a caret excerpt.
+    let config: MethodConfig = toml::from_str(text)
+        .map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim_end()))?;
+    config
+        .validate()
+        .with_context(|| format!("{origin}: invalid method"))?;
+    Ok(config)
+}
+
+impl MethodConfig {
+    /// Checks the values the trainer relies on.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if self.name.trim().is_empty() {
+            bail!("name must not be empty");
+        }
+        let t = &self.triplet;
+        if t.anchors == 0 || t.positives == 0 || t.negatives == 0 {
+            bail!(
+                "triplet.anchors, triplet.positives and triplet.negatives must be ≥ 1 (got {}, {}, {})",
+                t.anchors, t.positives, t.negatives
+            );
+        }
+        if !(t.margin.is_finite() && t.margin > 0.0) {
+            bail!("triplet.margin must be positive, got {}", t.margin);
+        }
+        match &self.memory {
+            MemoryConfig::NaiveQueue { capacity } if *capacity < 32 => {
+                bail!("memory.capacity must be ≥ 32 (training starts at 32 frames), got {capacity}")
+            }
+            MemoryConfig::MultiStage {
+                sensory,
+                working,
+                long_term,
+                omega,
+            } => {
+                if *sensory == 0 || *working == 0 || *long_term == 0 {
+                    bail!("memory.sensory, memory.working and memory.long_term must be ≥ 1");
+                }
+                if !(0.0..=1.0).contains(omega) {
+                    bail!("memory.omega must lie in [0, 1], got {omega}");
+                }
+            }
+            MemoryConfig::Incloud { capacity, pairs } => {
+                if *capacity < 32 || *pairs == 0 {
+                    bail!("memory.capacity must be ≥ 32 and memory.pairs ≥ 1");
+                }
+            }
+            _ => {}
+        }
+        match &self.miner {
+            MinerConfig::Adaptive {
+                easier_threshold,
+                harder_threshold,
+            } => {
+                if !(*easier_threshold >= 0.0 && *harder_threshold >= 0.0) {
+                    bail!("miner thresholds must be ≥ 0");
+                }
+            }
+            MinerConfig::Smart { target_active } if !(0.0..=1.0).contains(target_active) => {
+                bail!("miner.target_active must lie in [0, 1], got {target_active}")
+            }
+            _ => {}
+        }
+        for (i, r) in self.regularizers.iter().enumerate() {
+            let w = r.weight();
+            if !(w.is_finite() && w >= 0.0) {
+                bail!(
+                    "regularizers[{i}] ({}): weight must be finite and ≥ 0, got {w}",
+                    r.name()
+                );
+            }
+            match r {
+                RegularizerConfig::Rmas { importance, .. }
+                    if importance != "abs" && importance != "squared" =>
+                {
+                    bail!("regularizers[{i}] (rmas): importance must be \"abs\" or \"squared\", got {importance:?}")
+                }
+                RegularizerConfig::Pkd { scale, .. } if scale != "paper" && scale != "official" => {
+                    bail!("regularizers[{i}] (pkd): scale must be \"paper\" or \"official\", got {scale:?}")
+                }
+                _ => {}
+            }
+            if self.regularizers[..i].iter().any(|o| o.name() == r.name()) {
+                bail!("regularizers[{i}]: term {} appears twice", r.name());
+            }
+        }
+        self.optimizer.validate()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_builtin_parses_and_validates() {
+        for name in BUILTIN_METHODS {
+            let m = builtin(name).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+            assert_eq!(&m.name, name);
+        }
+    }
+
+    #[test]
+    fn viper_matches_the_protocol() {
+        let m = builtin("viper").unwrap();
+        // 4 anchors × (1 + 1 positive + 5 negatives) = 28 images per step.
+        assert_eq!(m.triplet.images_per_step(), 28);
+        assert!(matches!(
+            m.memory,
+            MemoryConfig::MultiStage {
+                sensory: 500,
+                working: 400,
+                long_term: 100,
+                ..
+            }
+        ));
+        let terms: Vec<_> = m
+            .regularizers
+            .iter()
+            .map(|r| (r.name(), r.weight()))
+            .collect();
+        assert_eq!(terms, vec![("rmas", 100.0), ("pkd", 2.0)]);
+        assert_eq!(m.optimizer.lr, 0.002);
+        assert_eq!(m.optimizer.momentum, 0.9);
+    }
+
+    #[test]
+    fn baselines_use_twelve_images_per_step() {
+        for name in ["finetune", "ewc", "si", "airloop", "incloud"] {
+            // 4 × (1 + 1 + 1) = 12
+            assert_eq!(
+                builtin(name).unwrap().triplet.images_per_step(),
+                12,
+                "{name}"
+            );
+        }
+    }
+
+    #[test]
+    fn unknown_field_names_the_file_and_line() {
+        let text = "name = \"x\"\nbogus = 1\n";
+        let err = format!("{:#}", parse(text, "m.toml").unwrap_err());
+        assert!(
+            err.contains("m.toml") && err.contains("line 2") && err.contains("bogus"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn invalid_values_are_rejected_with_the_field_name() {
+        let base = include_str!("../../../configs/methods/viper.toml");
+        let bad = base.replace("negatives = 5", "negatives = 0");
+        let err = format!("{:#}", parse(&bad, "v.toml").unwrap_err());
+        assert!(
+            err.contains("v.toml") && err.contains("triplet.negatives"),
+            "{err}"
+        );
+        let bad = base.replace("omega = 0.5", "omega = 1.5");
+        let err = format!("{:#}", parse(&bad, "v.toml").unwrap_err());
+        assert!(err.contains("memory.omega"), "{err}");
+    }
+
+    #[test]
+    fn unknown_method_lists_the_builtins() {
+        let err = builtin("vipr").unwrap_err().to_string();
+        assert!(err.contains("vipr") && err.contains("airloop"), "{err}");
+    }
+}

@@ -1,0 +1,334 @@
+//! SGD with momentum, PyTorch semantics (`torch.optim.SGD`), because candle-nn's `SGD` has none.
+//!
+//! Per parameter `p` with gradient `g`, every step:
+//! ```text
+//! g   ← g + weight_decay · p                      (when weight_decay ≠ 0)
+//! buf ← g                                         (first step)
+//! buf ← momentum · buf + (1 − dampening) · g      (later steps)
+//! d   ← g + momentum · buf   (Nesterov)   or   d ← buf
+//! p   ← p − lr · d
+//! ```
+//! With `momentum = 0` no buffer is kept and this is plain SGD.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use candle_core::backprop::GradStore;
+use candle_core::{Device, Tensor, Var};
+use candle_nn::Optimizer;
+use serde::{Deserialize, Serialize};
+
+/// Hyper-parameters of [`SgdMomentum`] (PyTorch names and defaults, except `lr`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SgdConfig {
+    /// Learning rate.
+    pub lr: f64,
+    /// Momentum factor μ (0 disables the buffer).
+    #[serde(default)]
+    pub momentum: f64,
+    /// Dampening applied to the gradient in the buffer update (not on the first step).
+    #[serde(default)]
+    pub dampening: f64,
+    /// L2 penalty added to the gradient: `g += weight_decay · p`.
+    #[serde(default)]
+    pub weight_decay: f64,
+    /// Nesterov momentum (requires `momentum > 0` and `dampening = 0`, as in PyTorch).
+    #[serde(default)]
+    pub nesterov: bool,
+}
+
+impl SgdConfig {
+    /// Checks the combinations PyTorch rejects, with a message naming the field.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            bail!(
+                "optimizer.lr must be a positive finite number, got {}",
+                self.lr
+            );
+        }
+        for (name, v) in [
+            ("momentum", self.momentum),
+            ("dampening", self.dampening),
+            ("weight_decay", self.weight_decay),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("optimizer.{name} must be a finite number ≥ 0, got {v}");
+            }
+        }
+        if self.nesterov && (self.momentum <= 0.0 || self.dampening != 0.0) {
+            bail!("optimizer.nesterov requires momentum > 0 and dampening = 0");
+        }
+        Ok(())
+    }
+}
+
+/// SGD with momentum over a fixed list of variables; implements [`candle_nn::Optimizer`].
+#[derive(Debug)]
+pub struct SgdMomentum {
+    vars: Vec<Var>,
+    config: SgdConfig,
+    /// One momentum buffer per variable, `None` until the variable first receives a gradient.
+    buffers: Vec<Option<Tensor>>,
+}
+
+impl Optimizer for SgdMomentum {
+    type Config = SgdConfig;
+
+    fn new(vars: Vec<Var>, config: SgdConfig) -> candle_core::Result<Self> {
+        let vars: Vec<Var> = vars.into_iter().filter(|v| v.dtype().is_float()).collect();
+        let buffers = vec![None; vars.len()];
+        Ok(Self {
+            vars,
+            config,
+            buffers,
+        })
+    }
+
+    fn step(&mut self, grads: &GradStore) -> candle_core::Result<()> {
+        let c = self.config;
+        for (var, buffer) in self.vars.iter().zip(self.buffers.iter_mut()) {
+            let Some(grad) = grads.get(var) else { continue };
+            let mut grad = grad.clone();
+            if c.weight_decay != 0.0 {
+                grad = (grad + (var.as_tensor() * c.weight_decay)?)?;
+            }
+            let direction = if c.momentum != 0.0 {
+                let next = match buffer.as_ref() {
+                    None => grad.clone(),
+                    Some(buf) => ((buf * c.momentum)? + (&grad * (1.0 - c.dampening))?)?,
+                };
+                // Detached copy: the buffer must not hold the step's autograd graph.
+                let next = next.detach();
+                let direction = if c.nesterov {
+                    (&grad + (&next * c.momentum)?)?
+                } else {
+                    next.clone()
+                };
+                *buffer = Some(next);
+                direction
+            } else {
+                grad
+            };
+            var.set(&var.sub(&(direction * c.lr)?)?)?;
+        }
+        Ok(())
+    }
+
+    fn learning_rate(&self) -> f64 {
+        self.config.lr
+    }
+
+    fn set_learning_rate(&mut self, lr: f64) {
+        self.config.lr = lr;
+    }
+}
+
+impl SgdMomentum {
+    /// The configuration in use.
+    pub fn config(&self) -> &SgdConfig {
+        &self.config
+    }
+
+    /// The momentum buffers keyed `buf.<index>` (only those that exist yet).
+    pub fn state_tensors(&self) -> HashMap<String, Tensor> {
+        self.buffers
+            .iter()
+            .enumerate()
+            .filter_map(|(i, b)| b.as_ref().map(|b| (format!("buf.{i}"), b.clone())))
+            .collect()
+    }
+
+    /// Restores buffers saved by [`SgdMomentum::state_tensors`]; shapes must match the variables.
+    pub fn load_state_tensors(&mut self, mut state: HashMap<String, Tensor>) -> anyhow::Result<()> {
+        let mut buffers = vec![None; self.vars.len()];
+        for (i, (var, slot)) in self.vars.iter().zip(buffers.iter_mut()).enumerate() {
+            if let Some(t) = state.remove(&format!("buf.{i}")) {
+                if t.dims() != var.dims() {
+                    bail!(
+                        "optimizer state buf.{i} has shape {:?}, parameter has {:?}",
+                        t.dims(),
+                        var.dims()
+                    );
+                }
+                *slot = Some(t.to_dtype(var.dtype())?.to_device(var.device())?);
+            }
+        }
+        if let Some(extra) = state.keys().next() {
+            bail!(
+                "optimizer state has entry {extra} but the model has only {} parameters",
+                self.vars.len()
+            );
+        }
+        self.buffers = buffers;
+        Ok(())
+    }
+
+    /// Writes the momentum buffers to a safetensors file, atomically.
+    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
+        crate::atomic::write_safetensors(path, &self.state_tensors())
+    }
+
+    /// Reads buffers written by [`SgdMomentum::save`].
+    pub fn load(&mut self, path: &Path, device: &Device) -> anyhow::Result<()> {
+        let state = candle_core::safetensors::load(path, device)
+            .with_context(|| format!("reading optimizer state {}", path.display()))?;
+        self.load_state_tensors(state)
+            .with_context(|| format!("in optimizer state {}", path.display()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(momentum: f64, dampening: f64, wd: f64, nesterov: bool) -> SgdConfig {
+        SgdConfig {
+            lr: 0.1,
+            momentum,
+            dampening,
+            weight_decay: wd,
+            nesterov,
+        }
+    }
+
+    /// Loss = sum(c ⊙ p) has the constant gradient c, so each step is easy to follow by hand.
+    fn run_steps(config: SgdConfig, c: &[f32], p0: &[f32], steps: usize) -> Vec<f32> {
+        let dev = Device::Cpu;
+        let p = Var::from_slice(p0, p0.len(), &dev).unwrap();
+        let ct = Tensor::from_slice(c, c.len(), &dev).unwrap();
+        let mut opt = SgdMomentum::new(vec![p.clone()], config).unwrap();
+        for _ in 0..steps {
+            let loss = (p.as_tensor() * &ct).unwrap().sum_all().unwrap();
+            opt.backward_step(&loss).unwrap();
+        }
+        p.as_tensor().to_vec1().unwrap()
+    }
+
+    fn assert_close(got: &[f32], want: &[f32]) {
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "got {got:?}, want {want:?}");
+        }
+    }
+
+    #[test]
+    fn plain_sgd_without_momentum() {
+        // g = 2, lr 0.1: p = 1 − 0.2 − 0.2 = 0.6
+        assert_close(
+            &run_steps(cfg(0.0, 0.0, 0.0, false), &[2.0], &[1.0], 2),
+            &[0.6],
+        );
+    }
+
+    #[test]
+    fn momentum_matches_hand_computed_steps() {
+        // g = 1, μ = 0.9, lr = 0.1.
+        // step 1: buf = 1           → p = 1 − 0.1           = 0.9
+        // step 2: buf = 0.9 + 1 = 1.9 → p = 0.9 − 0.19      = 0.71
+        // step 3: buf = 1.71 + 1 = 2.71 → p = 0.71 − 0.271  = 0.439
+        assert_close(
+            &run_steps(cfg(0.9, 0.0, 0.0, false), &[1.0], &[1.0], 3),
+            &[0.439],
+        );
+    }
+
+    #[test]
+    fn dampening_is_not_applied_on_the_first_step() {
+        // g = 1, μ = 0.5, dampening 0.5, lr 0.1.
+        // step 1: buf = 1                     → p = 1 − 0.1   = 0.9
+        // step 2: buf = 0.5·1 + 0.5·1 = 1     → p = 0.9 − 0.1 = 0.8
+        assert_close(
+            &run_steps(cfg(0.5, 0.5, 0.0, false), &[1.0], &[1.0], 2),
+            &[0.8],
+        );
+    }
+
+    #[test]
+    fn nesterov_uses_gradient_plus_momentum_times_buffer() {
+        // g = 1, μ = 0.9, lr 0.1.
+        // step 1: buf = 1,   d = 1 + 0.9·1   = 1.9  → p = 1 − 0.19    = 0.81
+        // step 2: buf = 1.9, d = 1 + 0.9·1.9 = 2.71 → p = 0.81 − 0.271 = 0.539
+        assert_close(
+            &run_steps(cfg(0.9, 0.0, 0.0, true), &[1.0], &[1.0], 2),
+            &[0.539],
+        );
+    }
+
+    #[test]
+    fn weight_decay_adds_to_the_gradient() {
+        // g = 1 + 0.5·p, no momentum, lr 0.1, p0 = 2.
+        // step 1: g = 2    → p = 2 − 0.2     = 1.8
+        // step 2: g = 1.9  → p = 1.8 − 0.19  = 1.61
+        assert_close(
+            &run_steps(cfg(0.0, 0.0, 0.5, false), &[1.0], &[2.0], 2),
+            &[1.61],
+        );
+    }
+
+    #[test]
+    fn vector_parameters_update_elementwise() {
+        // c = [1, −2], μ = 0.9, two steps: Δ = −0.1·(1 + 1.9)·c = −0.29·c
+        let got = run_steps(cfg(0.9, 0.0, 0.0, false), &[1.0, -2.0], &[0.0, 0.0], 2);
+        assert_close(&got, &[-0.29, 0.58]);
+    }
+
+    #[test]
+    fn saved_state_resumes_identically() {
+        let dev = Device::Cpu;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("opt.safetensors");
+        let config = cfg(0.9, 0.0, 0.0, false);
+        let c = Tensor::new(&[1.0f32, 3.0], &dev).unwrap();
+        let step = |opt: &mut SgdMomentum, p: &Var| {
+            let loss = (p.as_tensor() * &c).unwrap().sum_all().unwrap();
+            opt.backward_step(&loss).unwrap();
+        };
+        // Uninterrupted: three steps.
+        let p = Var::new(&[1.0f32, 1.0], &dev).unwrap();
+        let mut opt = SgdMomentum::new(vec![p.clone()], config).unwrap();
+        for _ in 0..3 {
+            step(&mut opt, &p);
+        }
+        // Interrupted after one step, state saved, fresh optimizer loads it.
+        let q = Var::new(&[1.0f32, 1.0], &dev).unwrap();
+        let mut first = SgdMomentum::new(vec![q.clone()], config).unwrap();
+        step(&mut first, &q);
+        first.save(&path).unwrap();
+        let mut second = SgdMomentum::new(vec![q.clone()], config).unwrap();
+        second.load(&path, &dev).unwrap();
+        step(&mut second, &q);
+        step(&mut second, &q);
+        let a: Vec<f32> = p.as_tensor().to_vec1().unwrap();
+        let b: Vec<f32> = q.as_tensor().to_vec1().unwrap();
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn load_rejects_mismatched_shapes() {
+        let dev = Device::Cpu;
+        let p = Var::new(&[1.0f32, 1.0], &dev).unwrap();
+        let mut opt = SgdMomentum::new(vec![p], cfg(0.9, 0.0, 0.0, false)).unwrap();
+        let mut bad = HashMap::new();
+        bad.insert(
+            "buf.0".to_string(),
+            Tensor::zeros(3, candle_core::DType::F32, &dev).unwrap(),
+        );
+        let err = opt.load_state_tensors(bad).unwrap_err().to_string();
+        assert!(err.contains("buf.0") && err.contains("[3]"), "{err}");
+    }
+
+    #[test]
+    fn validate_rejects_bad_combinations() {
+        assert!(cfg(0.9, 0.0, 0.0, false).validate().is_ok());
+        let err = cfg(0.0, 0.0, 0.0, true).validate().unwrap_err().to_string();
+        assert!(err.contains("nesterov"), "{err}");
+        let mut c = cfg(0.9, 0.0, 0.0, false);
+        c.lr = -1.0;
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("optimizer.lr"));
+    }
+}
