@@ -1,0 +1,85 @@
+//! The convolutional primitives of the CNN backbone, in one place.
+//!
+//! Every conv / pool / bias+ReLU of VGG goes through these three functions so that a faster
+//! implementation (the custom CPU kernels of `viper-kernels`) can be swapped in here without
+//! touching the models. Each must stay differentiable with a *correct* gradient: candle
+//! 0.11.1's own `max_pool2d` backward scales by 1/k², which is why [`max_pool2x2`] is built
+//! from a reshape and a max reduction.
+
+use candle_core::{Result, Tensor};
+
+/// 2-D convolution of an NCHW batch with an OIHW `weight`, stride 1, zero `padding` on
+/// every side, no bias.
+pub fn conv2d(x: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
+    x.conv2d(weight, padding, 1, 1, 1)
+}
+
+/// `relu(x + bias)` with a per-channel `bias` of length C over an NCHW `x`.
+pub fn bias_relu(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let c = bias.dim(0)?;
+    x.broadcast_add(&bias.reshape((1, c, 1, 1))?)?.relu()
+}
+
+/// 2×2 max-pool with stride 2 (floor mode: an odd last row/column is dropped, as PyTorch).
+/// The gradient goes to the maximum of each window (to every tied maximum).
+pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let (ho, wo) = (h / 2, w / 2);
+    let x = x.narrow(2, 0, ho * 2)?.narrow(3, 0, wo * 2)?.contiguous()?;
+    x.reshape((b, c, ho, 2, wo, 2))?.max(5)?.max(3)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn max_pool_gradient_goes_to_the_maximum_with_weight_one() {
+        // [[1,2],[3,4]] → max = 4; d(sum)/dx = 1 at the 4, 0 elsewhere (candle's builtin gives 0.25).
+        let x = Var::new(&[[[[1f32, 2.], [3., 4.]]]], &Device::Cpu).unwrap();
+        let y = max_pool2x2(x.as_tensor()).unwrap();
+        assert_eq!(
+            y.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            vec![4.0]
+        );
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let gx = g
+            .get(x.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(gx, vec![0.0, 0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn max_pool_drops_odd_border_like_floor_mode() {
+        // 3×5 input → 1×2 output: windows rows 0-1, cols 0-1 and 2-3.
+        let v: Vec<f32> = (0..15).map(|i| i as f32).collect();
+        let x = Tensor::from_vec(v, (1, 1, 3, 5), &Device::Cpu).unwrap();
+        let y = max_pool2x2(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // window 1: {0,1,5,6} → 6; window 2: {2,3,7,8} → 8
+        assert_eq!(y, vec![6.0, 8.0]);
+    }
+
+    #[test]
+    fn bias_relu_adds_per_channel_then_clips() {
+        let x = Tensor::from_vec(vec![-1f32, 0.5, -1., 0.5], (1, 2, 1, 2), &Device::Cpu).unwrap();
+        let b = Tensor::new(&[0.25f32, 1.0], &Device::Cpu).unwrap();
+        let y = bias_relu(&x, &b)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // channel 0: -0.75→0, 0.75; channel 1: 0, 1.5
+        assert_eq!(y, vec![0.0, 0.75, 0.0, 1.5]);
+    }
+}
