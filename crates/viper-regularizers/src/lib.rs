@@ -1,1 +1,49 @@
 //! Continual-learning regularizers: RMAS, MAS, PKD, RKD, AKD, KD, EWC, SI.
+//!
+//! Continual place recognition trains on one environment after another; these terms keep the
+//! model from forgetting the earlier ones. Two families:
+//!
+//! * **Parameter anchoring** (RMAS, MAS, EWC, SI): a per-parameter importance Ω is estimated
+//!   during each environment; later environments pay `Σ Ω̄_old (θ − θ*)²`, with Ω̄_old the mean
+//!   importance of all previous environments and θ* the parameters at the start of the current
+//!   one (AirLoop's `L2RegLoss`).
+//! * **Distillation** (PKD, RKD, AKD, KD): the descriptors of the frozen previous-environment model
+//!   (the teacher) on the same images constrain the student's descriptors.
+//!
+//! Each term implements [`Regularizer`], a set of lifecycle hooks the trainer calls (begin/end of
+//! an environment, the forward-time loss of a step, after backward, after the optimizer step).
+//! A method is a list of (term, weight), [`Regularization`], built from the `[[regularizer]]`
+//! entries of its config ([`RegularizerConfig`]); it is itself a [`Regularizer`]. Its state is
+//! saved with [`save_state`] and restored with [`load_state`] so a run resumes identically.
+//!
+//! The crate does not know the model: it sees the trainable parameters as named
+//! [`candle_core::Var`]s and the step's descriptors as a B×d tensor. Formulas and defaults follow
+//! `PROTOCOL.md` (Regularizers) and the AirLoop/VIPeR/InCloud code; each module documents its
+//! formula and where options select the other reading.
+#![warn(missing_docs)]
+
+mod anchor;
+mod compose;
+mod config;
+mod distill;
+mod ewc;
+mod mas;
+mod ops;
+mod si;
+mod state;
+mod term;
+
+#[cfg(test)]
+mod tests;
+
+pub use compose::{Regularization, TermLoss, WeightedTerm};
+pub use config::{
+    AkdConfig, EwcConfig, KdConfig, MasConfig, PkdConfig, RegularizerConfig, RkdConfig, RmasConfig,
+    SiConfig,
+};
+pub use distill::{DistillKind, Distillation, PkdScale};
+pub use ewc::{Ewc, EwcNormaliser};
+pub use mas::{ImportanceMode, OutputSensitivity, Sensitivity};
+pub use si::{Si, SiPath};
+pub use state::{load_state, save_state, COUNTERS_FILE, TENSORS_FILE};
+pub use term::{named_vars, NamedVars, Regularizer, StepContext, TermState};
