@@ -79,9 +79,12 @@ fn reference_recall(sim: &[f32], rel: &[bool], n: usize, k: usize) -> (f64, usiz
 }
 
 /// A random N×N problem. Half the time similarities come from 9 levels in [−1, 1] (many
-/// ties, including ties with the self entry at 0), otherwise continuous in [−1, 1].
+/// ties, including ties with the self entry at 0), otherwise continuous in [−1, 1]. N up to
+/// 150 and relevance densities down to 0.5 % so the kernels' block paths (64 entries with or
+/// without a relevant frame) are exercised as well as the short-row remainders.
 fn problem() -> impl Strategy<Value = (usize, Vec<f32>, Vec<bool>)> {
-    (1usize..=40, any::<bool>(), 0.05f64..0.95).prop_flat_map(|(n, coarse, density)| {
+    let density = prop_oneof![0.005f64..0.05, 0.05f64..0.95];
+    (1usize..=150, any::<bool>(), density).prop_flat_map(|(n, coarse, density)| {
         let value = if coarse {
             (-4i8..=4).prop_map(|v| f32::from(v) / 4.0).boxed()
         } else {
