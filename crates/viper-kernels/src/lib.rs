@@ -1,1 +1,135 @@
-//! Fast CPU kernels as candle custom ops: conv2d, max-pool with indices, bias+ReLU.
+//! Fast CPU kernels for VGG-style training in candle 0.11: conv2d, 2×2 max-pool and per-channel
+//! bias (+ ReLU), each as a candle custom op with its own backward.
+//!
+//! Why: candle's CPU convolution backward goes through a naive `conv_transpose2d` loop, its
+//! `max_pool2d` backward scales the gradient by 1/4, and its elementwise backward passes cost
+//! more than their forward passes (`/work/shared/reference/rust-stack.md` §2, §5). Here:
+//!
+//! * [`conv2d`]: im2col over tiles of output rows + `gemm` (the GEMM candle itself uses), for
+//!   the forward, the input gradient (`col2im(Wᵀ·dy)`) and the weight gradient
+//!   (`dy·im2col(x)ᵀ`); images are spread over the rayon pool.
+//! * [`max_pool2x2`]: saves the argmax of each window; the backward scatters the gradient to it.
+//! * [`bias_relu`] / [`bias_add`]: the backward masks with `y > 0` and sums per channel.
+//!
+//! Dispatch is invisible to callers: on the CPU with f32 or f64 the custom ops run; on any
+//! other device or dtype (e.g. the `cuda` build) the functions fall back to candle's own ops,
+//! except that max-pool never uses candle's broken `max_pool2d` backward (it uses a
+//! reshape + `max` formulation whose gradient is exact).
+#![warn(missing_docs)]
+
+mod bias;
+mod conv;
+mod conv_kernels;
+mod pool;
+mod storage;
+
+pub use conv::ConvParams;
+
+use candle_core::{DType, Device, Result, Tensor};
+
+/// Whether the custom CPU kernels handle this tensor (CPU device, f32 or f64).
+pub fn uses_custom_kernels(t: &Tensor) -> bool {
+    matches!(t.device(), Device::Cpu) && matches!(t.dtype(), DType::F32 | DType::F64)
+}
+
+/// 2-d convolution `x [N, C_in, H, W] ⋆ w [C_out, C_in, k_h, k_w]` (+ `bias [C_out]`), with
+/// dilation 1 and one group; differentiable in every argument.
+pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, params: ConvParams) -> Result<Tensor> {
+    let y =
+        if uses_custom_kernels(x) && w.dtype() == x.dtype() && w.device().same_device(x.device()) {
+            x.contiguous()?
+                .apply_op2(&w.contiguous()?, conv::Conv2dOp(params))?
+        } else {
+            x.conv2d(w, params.padding, params.stride, 1, 1)?
+        };
+    match bias {
+        Some(b) => bias_add(&y, b),
+        None => Ok(y),
+    }
+}
+
+/// `relu(conv2d(x, w) + b)`: the VGG layer.
+pub fn conv2d_bias_relu(x: &Tensor, w: &Tensor, b: &Tensor, params: ConvParams) -> Result<Tensor> {
+    bias_relu(&conv2d(x, w, None, params)?, b)
+}
+
+/// `max(x + b, 0)` with `b` broadcast along axis 1 (`x` is `[N, C, ...]`, `b` has `C` values).
+/// The gradient at exactly 0 is 0, as in PyTorch.
+pub fn bias_relu(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    bias_act(x, b, true)
+}
+
+/// `x + b` with `b` broadcast along axis 1 (`x` is `[N, C, ...]`, `b` has `C` values).
+pub fn bias_add(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    bias_act(x, b, false)
+}
+
+fn bias_act(x: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> {
+    if uses_custom_kernels(x) && b.dtype() == x.dtype() && b.device().same_device(x.device()) {
+        return x
+            .contiguous()?
+            .apply_op2(&b.contiguous()?, bias::BiasActOp { relu });
+    }
+    let y = x.broadcast_add(&channel_broadcast(x, b)?)?;
+    if relu {
+        y.relu()
+    } else {
+        Ok(y)
+    }
+}
+
+/// `b` reshaped to `[1, C, 1, …]` so that it broadcasts against `x`.
+fn channel_broadcast(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let mut shape = vec![1usize; x.rank()];
+    if x.rank() < 2 {
+        candle_core::bail!("bias: expected at least [N, C], got shape {:?}", x.dims())
+    }
+    shape[1] = b.elem_count();
+    b.reshape(shape)
+}
+
+/// 2×2 max-pool with stride 2 on `[N, C, H, W]` (odd H/W: the last row/column is dropped).
+/// The gradient goes entirely to each window's maximum (first one on ties).
+pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+    if uses_custom_kernels(x) {
+        x.contiguous()?.apply_op1(pool::MaxPool2x2Op::new())
+    } else {
+        max_pool2x2_reshape(x)
+    }
+}
+
+/// Max-pool built from `reshape` + `max`, whose candle backward is exact (rust-stack.md §2.3).
+/// On exact ties every tied input receives the gradient.
+fn max_pool2x2_reshape(x: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let x = x
+        .narrow(2, 0, h / 2 * 2)?
+        .narrow(3, 0, w / 2 * 2)?
+        .contiguous()?;
+    x.reshape((b, c, h / 2, 2, w / 2, 2))?.max(5)?.max(3)
+}
+
+#[doc(hidden)]
+/// The candle-only formulations, exposed for the tests and the benchmark baseline.
+pub mod reference {
+    use super::*;
+
+    /// `conv2d` on candle's own op (+ broadcast bias).
+    pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, p: ConvParams) -> Result<Tensor> {
+        let y = x.conv2d(w, p.padding, p.stride, 1, 1)?;
+        match bias {
+            Some(b) => y.broadcast_add(&channel_broadcast(&y, b)?),
+            None => Ok(y),
+        }
+    }
+
+    /// `relu(x + b)` on candle's own ops.
+    pub fn bias_relu(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+        x.broadcast_add(&channel_broadcast(x, b)?)?.relu()
+    }
+
+    /// Max-pool with an exact gradient on candle's own ops.
+    pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+        max_pool2x2_reshape(x)
+    }
+}

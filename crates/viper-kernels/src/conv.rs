@@ -1,0 +1,175 @@
+//! Conv2d as candle custom ops: forward, input gradient and weight gradient, each on
+//! im2col + GEMM ([`crate::conv_kernels`]). The backward of the forward op calls the two
+//! gradient ops, so a training step never touches candle's `conv_transpose2d`.
+
+use crate::conv_kernels::{conv_forward, conv_grad_input, conv_grad_weight, ConvGeom};
+use crate::storage::contiguous_slice;
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
+
+/// Stride and zero padding of a convolution (same on both axes; dilation 1, one group).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvParams {
+    /// Step between output pixels, in input pixels.
+    pub stride: usize,
+    /// Zeros added on every side.
+    pub padding: usize,
+}
+
+impl ConvParams {
+    /// The VGG case: 3×3 kernels with stride 1 and padding 1 keep the spatial size.
+    pub const SAME_3X3: ConvParams = ConvParams {
+        stride: 1,
+        padding: 1,
+    };
+}
+
+/// Runs `f::<T>` for the dtype shared by two storages and wraps the result.
+macro_rules! by_float_dtype {
+    ($s1:expr, $s2:expr, $name:expr, |$t:ident| $body:expr) => {
+        match $crate::storage::float_dtype($s1, $s2, $name)? {
+            DType::F32 => {
+                type $t = f32;
+                let (v, shape): (Vec<$t>, Shape) = $body;
+                Ok((<$t as WithDType>::to_cpu_storage_owned(v), shape))
+            }
+            DType::F64 => {
+                type $t = f64;
+                let (v, shape): (Vec<$t>, Shape) = $body;
+                Ok((<$t as WithDType>::to_cpu_storage_owned(v), shape))
+            }
+            _ => unreachable!("float_dtype only admits f32 and f64"),
+        }
+    };
+}
+pub(crate) use by_float_dtype;
+
+/// `y = conv2d(x, w)`; `x` NCHW, `w` `[C_out, C_in, k_h, k_w]`.
+pub(crate) struct Conv2dOp(pub ConvParams);
+
+impl CustomOp2 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "viper-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = ConvGeom::new(l1.dims(), l2.dims(), self.0.stride, self.0.padding)?;
+        by_float_dtype!(s1, s2, self.name(), |T| {
+            let x = contiguous_slice::<T>(s1, l1, "conv2d input")?;
+            let w = contiguous_slice::<T>(s2, l2, "conv2d kernel")?;
+            (
+                conv_forward(&g, x, w),
+                Shape::from((g.batch, g.c_out, g.ho, g.wo)),
+            )
+        })
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let dx = dy.apply_op2_no_bwd(
+            w,
+            &ConvGradInputOp {
+                params: self.0,
+                x_dims: x.dims4()?,
+            },
+        )?;
+        let dw = x.apply_op2_no_bwd(
+            &dy,
+            &ConvGradWeightOp {
+                params: self.0,
+                w_dims: w.dims4()?,
+            },
+        )?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// `dx = ∂L/∂x` from `(dy, w)`; the input shape is kept because a strided conv's output size
+/// does not determine it.
+pub(crate) struct ConvGradInputOp {
+    pub params: ConvParams,
+    pub x_dims: (usize, usize, usize, usize),
+}
+
+impl CustomOp2 for ConvGradInputOp {
+    fn name(&self) -> &'static str {
+        "viper-conv2d-grad-input"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = self.x_dims;
+        let g = ConvGeom::new(
+            &[b, c, h, w],
+            l2.dims(),
+            self.params.stride,
+            self.params.padding,
+        )?;
+        if l1.dims() != [g.batch, g.c_out, g.ho, g.wo] {
+            candle_core::bail!(
+                "conv2d grad-input: gradient shape {:?} does not match",
+                l1.dims()
+            )
+        }
+        by_float_dtype!(s1, s2, self.name(), |T| {
+            let dy = contiguous_slice::<T>(s1, l1, "conv2d output gradient")?;
+            let wt = contiguous_slice::<T>(s2, l2, "conv2d kernel")?;
+            (conv_grad_input(&g, dy, wt), Shape::from(self.x_dims))
+        })
+    }
+}
+
+/// `dw = ∂L/∂w` from `(x, dy)`.
+pub(crate) struct ConvGradWeightOp {
+    pub params: ConvParams,
+    pub w_dims: (usize, usize, usize, usize),
+}
+
+impl CustomOp2 for ConvGradWeightOp {
+    fn name(&self) -> &'static str {
+        "viper-conv2d-grad-weight"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (co, ci, kh, kw) = self.w_dims;
+        let g = ConvGeom::new(
+            l1.dims(),
+            &[co, ci, kh, kw],
+            self.params.stride,
+            self.params.padding,
+        )?;
+        if l2.dims() != [g.batch, g.c_out, g.ho, g.wo] {
+            candle_core::bail!(
+                "conv2d grad-weight: gradient shape {:?} does not match",
+                l2.dims()
+            )
+        }
+        by_float_dtype!(s1, s2, self.name(), |T| {
+            let x = contiguous_slice::<T>(s1, l1, "conv2d input")?;
+            let dy = contiguous_slice::<T>(s2, l2, "conv2d output gradient")?;
+            (conv_grad_weight(&g, x, dy), Shape::from(self.w_dims))
+        })
+    }
+}

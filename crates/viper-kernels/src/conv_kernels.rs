@@ -1,0 +1,424 @@
+//! Plain-slice convolution kernels: im2col / col2im over tiles of output rows plus `gemm`.
+//!
+//! Layouts are candle's: `x` is NCHW, `w` is `[C_out, C_in, k_h, k_w]` (= a row-major
+//! `[C_out, K]` matrix with `K = C_in·k_h·k_w`), `y` is NCHW. A tile of output rows
+//! `r0..r1` has `nt = (r1 - r0)·W_out` pixels and its im2col matrix is `[K, nt]`, row-major.
+//! Tiles keep that matrix in L2 instead of materialising it for the whole image.
+
+use crate::storage::gemm_parallelism;
+use candle_core::WithDType;
+use rayon::prelude::*;
+
+/// Target number of elements of one im2col tile (1 MiB of f32: about L2 size on Zen 4).
+const TILE_ELEMS: usize = 1 << 18;
+/// Lower bound on the pixels in a tile, so the GEMM's `n` stays large enough to be efficient.
+const MIN_TILE_PIXELS: usize = 512;
+
+/// Shape of one convolution (dilation 1, one group).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct ConvGeom {
+    pub batch: usize,
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub c_out: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub ho: usize,
+    pub wo: usize,
+}
+
+impl ConvGeom {
+    /// Validates the shapes and computes the output size; errors read like candle's.
+    pub fn new(
+        x: &[usize],
+        wt: &[usize],
+        stride: usize,
+        pad: usize,
+    ) -> candle_core::Result<ConvGeom> {
+        let (&[batch, c_in, h, w], &[c_out, c_in_w, kh, kw]) = (x, wt) else {
+            candle_core::bail!("conv2d: expected 4-d input and kernel, got {x:?} and {wt:?}")
+        };
+        if c_in != c_in_w {
+            candle_core::bail!("conv2d: input has {c_in} channels but the kernel expects {c_in_w}")
+        }
+        if stride == 0 {
+            candle_core::bail!("conv2d: stride must be positive")
+        }
+        if h + 2 * pad < kh || w + 2 * pad < kw {
+            candle_core::bail!(
+                "conv2d: kernel {kh}x{kw} larger than padded input {h}x{w} (pad {pad})"
+            )
+        }
+        let ho = (h + 2 * pad - kh) / stride + 1;
+        let wo = (w + 2 * pad - kw) / stride + 1;
+        Ok(ConvGeom {
+            batch,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh,
+            kw,
+            stride,
+            pad,
+            ho,
+            wo,
+        })
+    }
+
+    /// Rows of the im2col matrix.
+    pub fn k(&self) -> usize {
+        self.c_in * self.kh * self.kw
+    }
+    fn in_image(&self) -> usize {
+        self.c_in * self.h * self.w
+    }
+    fn out_image(&self) -> usize {
+        self.c_out * self.ho * self.wo
+    }
+    /// A 1×1 stride-1 unpadded conv reads the input image directly as its im2col matrix.
+    fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
+    }
+    /// Output-row tiles `(r0, r1)`.
+    fn tiles(&self) -> Vec<(usize, usize)> {
+        let want = (TILE_ELEMS / self.k().max(1)).max(MIN_TILE_PIXELS);
+        let rows = want.div_ceil(self.wo.max(1)).clamp(1, self.ho.max(1));
+        (0..self.ho)
+            .step_by(rows)
+            .map(|r0| (r0, (r0 + rows).min(self.ho)))
+            .collect()
+    }
+    /// Output columns `lo..hi` whose input column `ox·s + kj − pad` lies inside the image.
+    fn valid_cols(&self, kj: usize) -> (usize, usize) {
+        let lo = if self.pad > kj {
+            (self.pad - kj).div_ceil(self.stride)
+        } else {
+            0
+        };
+        let hi = if self.w + self.pad > kj {
+            ((self.w - 1 + self.pad - kj) / self.stride + 1).min(self.wo)
+        } else {
+            0
+        };
+        (lo.min(self.wo), hi.max(lo.min(self.wo)))
+    }
+    /// Input row read by output row `oy` and kernel row `ki`, if inside the image.
+    fn input_row(&self, oy: usize, ki: usize) -> Option<usize> {
+        let iy = (oy * self.stride + ki).checked_sub(self.pad)?;
+        (iy < self.h).then_some(iy)
+    }
+}
+
+/// Fills `col` (`[K, nt]`) with the patches of output rows `r0..r1` of one image.
+fn im2col<T: WithDType>(x: &[T], g: &ConvGeom, r0: usize, r1: usize, col: &mut [T]) {
+    let nt = (r1 - r0) * g.wo;
+    let zero = T::from_f64(0.0);
+    let plane_len = g.h * g.w;
+    for ci in 0..g.c_in {
+        let plane = &x[ci * plane_len..(ci + 1) * plane_len];
+        for ki in 0..g.kh {
+            for kj in 0..g.kw {
+                let row = ((ci * g.kh + ki) * g.kw + kj) * nt;
+                let dst = &mut col[row..row + nt];
+                let (lo, hi) = g.valid_cols(kj);
+                for oy in r0..r1 {
+                    let seg = &mut dst[(oy - r0) * g.wo..(oy - r0 + 1) * g.wo];
+                    let Some(iy) = g.input_row(oy, ki) else {
+                        seg.fill(zero);
+                        continue;
+                    };
+                    let src = &plane[iy * g.w..(iy + 1) * g.w];
+                    seg[..lo].fill(zero);
+                    seg[hi..].fill(zero);
+                    if g.stride == 1 {
+                        let ix0 = lo + kj - g.pad;
+                        seg[lo..hi].copy_from_slice(&src[ix0..ix0 + (hi - lo)]);
+                    } else {
+                        for (ox, v) in seg.iter_mut().enumerate().take(hi).skip(lo) {
+                            *v = src[ox * g.stride + kj - g.pad];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adds the patch gradients `col` (`[K, nt]`, output rows `r0..r1`) back into one image `dx`.
+fn col2im_add<T: WithDType>(col: &[T], g: &ConvGeom, r0: usize, r1: usize, dx: &mut [T]) {
+    let nt = (r1 - r0) * g.wo;
+    let plane_len = g.h * g.w;
+    for ci in 0..g.c_in {
+        let plane = &mut dx[ci * plane_len..(ci + 1) * plane_len];
+        for ki in 0..g.kh {
+            for kj in 0..g.kw {
+                let row = ((ci * g.kh + ki) * g.kw + kj) * nt;
+                let src_rows = &col[row..row + nt];
+                let (lo, hi) = g.valid_cols(kj);
+                for oy in r0..r1 {
+                    let Some(iy) = g.input_row(oy, ki) else {
+                        continue;
+                    };
+                    let seg = &src_rows[(oy - r0) * g.wo..(oy - r0 + 1) * g.wo];
+                    let dst = &mut plane[iy * g.w..(iy + 1) * g.w];
+                    if g.stride == 1 {
+                        let ix0 = lo + kj - g.pad;
+                        for (d, &s) in dst[ix0..ix0 + (hi - lo)].iter_mut().zip(&seg[lo..hi]) {
+                            *d += s;
+                        }
+                    } else {
+                        for (ox, &s) in seg.iter().enumerate().take(hi).skip(lo) {
+                            dst[ox * g.stride + kj - g.pad] += s;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Row-major GEMM `dst (m×n, row stride dst_rs) (+)= lhs (m×k) · rhs (k×n)` with explicit
+/// strides for the operands.
+///
+/// # Safety
+/// Every index the strides address must lie inside the allocations behind the pointers.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_into<T: WithDType>(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut T,
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: *const T,
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: *const T,
+    (rhs_rs, rhs_cs): (usize, usize),
+    par: gemm::Parallelism,
+) {
+    let one = T::from_f64(1.0);
+    // SAFETY: forwarded to the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs,
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs,
+            rhs_cs as isize,
+            rhs_rs as isize,
+            one,
+            one,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// One image of the forward pass: `y_img = W · im2col(x_img)`.
+fn forward_image<T: WithDType>(
+    g: &ConvGeom,
+    x_img: &[T],
+    wt: &[T],
+    y_img: &mut [T],
+    col: &mut Vec<T>,
+    par: gemm::Parallelism,
+) {
+    let (k, hw_out) = (g.k(), g.ho * g.wo);
+    for (r0, r1) in g.tiles() {
+        let nt = (r1 - r0) * g.wo;
+        let rhs = if g.is_pointwise() {
+            &x_img[r0 * g.wo..]
+        } else {
+            col.resize(k * nt, T::from_f64(0.0));
+            im2col(x_img, g, r0, r1, col);
+            &col[..]
+        };
+        let rhs_rs = if g.is_pointwise() { hw_out } else { nt };
+        // SAFETY: y_img holds c_out rows of hw_out; tile columns r0·wo..r1·wo are in range;
+        // wt is [c_out, k]; rhs is [k, nt] with row stride rhs_rs.
+        unsafe {
+            gemm_into(
+                (g.c_out, nt, k),
+                y_img[r0 * g.wo..].as_mut_ptr(),
+                hw_out,
+                false,
+                wt.as_ptr(),
+                (k, 1),
+                rhs.as_ptr(),
+                (rhs_rs, 1),
+                par,
+            )
+        }
+    }
+}
+
+/// Forward convolution of a whole batch.
+pub(crate) fn conv_forward<T: WithDType>(g: &ConvGeom, x: &[T], wt: &[T]) -> Vec<T> {
+    let mut y = vec![T::from_f64(0.0); g.batch * g.out_image()];
+    if g.out_image() == 0 {
+        return y;
+    }
+    let (by_image, par) = gemm_parallelism(g.batch);
+    let x_imgs = x.chunks(g.in_image().max(1));
+    if by_image {
+        y.par_chunks_mut(g.out_image())
+            .zip(x_imgs.collect::<Vec<_>>())
+            .for_each_init(Vec::new, |col, (y_img, x_img)| {
+                forward_image(g, x_img, wt, y_img, col, par)
+            });
+    } else {
+        let mut col = Vec::new();
+        for (y_img, x_img) in y.chunks_mut(g.out_image()).zip(x_imgs) {
+            forward_image(g, x_img, wt, y_img, &mut col, par);
+        }
+    }
+    y
+}
+
+/// One image of the input gradient: `dx_img = col2im(Wᵀ · dy_img)`.
+fn grad_input_image<T: WithDType>(
+    g: &ConvGeom,
+    dy_img: &[T],
+    wt: &[T],
+    dx_img: &mut [T],
+    col: &mut Vec<T>,
+    par: gemm::Parallelism,
+) {
+    let (k, hw_out) = (g.k(), g.ho * g.wo);
+    for (r0, r1) in g.tiles() {
+        let nt = (r1 - r0) * g.wo;
+        let pointwise = g.is_pointwise();
+        let (dst, dst_rs) = if pointwise {
+            (dx_img[r0 * g.wo..].as_mut_ptr(), hw_out)
+        } else {
+            col.resize(k * nt, T::from_f64(0.0));
+            (col.as_mut_ptr(), nt)
+        };
+        // SAFETY: Wᵀ is read from the [c_out, k] kernel with strides (1, k); dy tile columns
+        // r0·wo..r1·wo of c_out rows of hw_out; dst is [k, nt] with row stride dst_rs.
+        unsafe {
+            gemm_into(
+                (k, nt, g.c_out),
+                dst,
+                dst_rs,
+                false,
+                wt.as_ptr(),
+                (1, k),
+                dy_img[r0 * g.wo..].as_ptr(),
+                (hw_out, 1),
+                par,
+            )
+        }
+        if !pointwise {
+            col2im_add(col, g, r0, r1, dx_img);
+        }
+    }
+}
+
+/// Gradient of the loss with respect to the input.
+pub(crate) fn conv_grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], wt: &[T]) -> Vec<T> {
+    let mut dx = vec![T::from_f64(0.0); g.batch * g.in_image()];
+    if g.in_image() == 0 || g.out_image() == 0 {
+        return dx;
+    }
+    let (by_image, par) = gemm_parallelism(g.batch);
+    let dy_imgs = dy.chunks(g.out_image());
+    if by_image {
+        dx.par_chunks_mut(g.in_image())
+            .zip(dy_imgs.collect::<Vec<_>>())
+            .for_each_init(Vec::new, |col, (dx_img, dy_img)| {
+                grad_input_image(g, dy_img, wt, dx_img, col, par)
+            });
+    } else {
+        let mut col = Vec::new();
+        for (dx_img, dy_img) in dx.chunks_mut(g.in_image()).zip(dy_imgs) {
+            grad_input_image(g, dy_img, wt, dx_img, &mut col, par);
+        }
+    }
+    dx
+}
+
+/// One image's contribution to the weight gradient: `dw += dy_img · im2col(x_img)ᵀ`.
+fn grad_weight_image<T: WithDType>(
+    g: &ConvGeom,
+    x_img: &[T],
+    dy_img: &[T],
+    dw: &mut [T],
+    col: &mut Vec<T>,
+    par: gemm::Parallelism,
+) {
+    let (k, hw_out) = (g.k(), g.ho * g.wo);
+    for (r0, r1) in g.tiles() {
+        let nt = (r1 - r0) * g.wo;
+        let (rhs, rhs_cs) = if g.is_pointwise() {
+            (&x_img[r0 * g.wo..], hw_out)
+        } else {
+            col.resize(k * nt, T::from_f64(0.0));
+            im2col(x_img, g, r0, r1, col);
+            (&col[..], nt)
+        };
+        // SAFETY: dy tile is [c_out, nt] with row stride hw_out; the transposed patch matrix
+        // is read with strides (1, rhs_cs) from a [k, ·] buffer; dw is [c_out, k].
+        unsafe {
+            gemm_into(
+                (g.c_out, k, nt),
+                dw.as_mut_ptr(),
+                k,
+                true,
+                dy_img[r0 * g.wo..].as_ptr(),
+                (hw_out, 1),
+                rhs.as_ptr(),
+                (1, rhs_cs),
+                par,
+            )
+        }
+    }
+}
+
+/// Gradient of the loss with respect to the kernel, summed over the batch.
+pub(crate) fn conv_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) -> Vec<T> {
+    let len = g.c_out * g.k();
+    let zero = T::from_f64(0.0);
+    if g.in_image() == 0 || g.out_image() == 0 {
+        return vec![zero; len];
+    }
+    let (by_image, par) = gemm_parallelism(g.batch);
+    let pairs: Vec<(&[T], &[T])> = x
+        .chunks(g.in_image())
+        .zip(dy.chunks(g.out_image()))
+        .collect();
+    if by_image {
+        pairs
+            .into_par_iter()
+            .fold(
+                || (vec![zero; len], Vec::new()),
+                |(mut dw, mut col), (x_img, dy_img)| {
+                    grad_weight_image(g, x_img, dy_img, &mut dw, &mut col, par);
+                    (dw, col)
+                },
+            )
+            .map(|(dw, _)| dw)
+            .reduce_with(|mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(a, &b)| *a += b);
+                a
+            })
+            .unwrap_or_else(|| vec![zero; len])
+    } else {
+        let (mut dw, mut col) = (vec![zero; len], Vec::new());
+        for (x_img, dy_img) in pairs {
+            grad_weight_image(g, x_img, dy_img, &mut dw, &mut col, par);
+        }
+        dw
+    }
+}

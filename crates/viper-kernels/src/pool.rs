@@ -1,0 +1,174 @@
+//! 2×2 stride-2 max-pool as a candle custom op that saves the argmax of every window, with an
+//! exact backward: the whole gradient goes to the (first) maximum, as in PyTorch. Candle's own
+//! `max_pool2d` backward scales it by 1/4 (rust-stack.md §2.1).
+//!
+//! Odd heights and widths drop the last row/column (floor mode); those inputs get zero gradient.
+
+use crate::conv::by_float_dtype;
+use crate::storage::contiguous_slice;
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType,
+};
+use rayon::prelude::*;
+use std::sync::{Arc, Mutex};
+
+/// Position of the maximum inside a 2×2 window: `0 1 / 2 3`.
+type WindowIndex = u8;
+
+fn dims_nchw(layout: &Layout) -> Result<(usize, usize, usize, usize)> {
+    match *layout.dims() {
+        [b, c, h, w] => Ok((b, c, h, w)),
+        ref d => candle_core::bail!("max_pool2x2: expected an NCHW tensor, got shape {d:?}"),
+    }
+}
+
+/// Index (0–3) of the first maximum of `v`; a NaN wins, so NaNs propagate like in PyTorch.
+#[allow(clippy::eq_op)]
+fn argmax4<T: WithDType>(v: [T; 4]) -> usize {
+    let mut best = 0;
+    for i in 1..4 {
+        let (cand, cur) = (v[i], v[best]);
+        let cur_is_nan = cur != cur;
+        if !cur_is_nan && (cand > cur || cand != cand) {
+            best = i;
+        }
+    }
+    best
+}
+
+fn pool_forward<T: WithDType>(
+    x: &[T],
+    (b, c, h, w): (usize, usize, usize, usize),
+) -> (Vec<T>, Vec<WindowIndex>) {
+    let (ho, wo) = (h / 2, w / 2);
+    let out_plane = ho * wo;
+    let mut y = vec![T::from_f64(0.0); b * c * out_plane];
+    let mut idx = vec![0 as WindowIndex; b * c * out_plane];
+    if out_plane == 0 {
+        return (y, idx);
+    }
+    y.par_chunks_mut(out_plane)
+        .zip(idx.par_chunks_mut(out_plane))
+        .enumerate()
+        .for_each(|(p, (yp, ip))| {
+            let xp = &x[p * h * w..(p + 1) * h * w];
+            for oy in 0..ho {
+                let r0 = &xp[2 * oy * w..(2 * oy + 1) * w];
+                let r1 = &xp[(2 * oy + 1) * w..(2 * oy + 2) * w];
+                for ox in 0..wo {
+                    let v = [r0[2 * ox], r0[2 * ox + 1], r1[2 * ox], r1[2 * ox + 1]];
+                    let i = argmax4(v);
+                    yp[oy * wo + ox] = v[i];
+                    ip[oy * wo + ox] = i as WindowIndex;
+                }
+            }
+        });
+    (y, idx)
+}
+
+fn pool_backward<T: WithDType>(
+    dy: &[T],
+    idx: &[WindowIndex],
+    (b, c, h, w): (usize, usize, usize, usize),
+) -> Vec<T> {
+    let (ho, wo) = (h / 2, w / 2);
+    let out_plane = ho * wo;
+    let mut dx = vec![T::from_f64(0.0); b * c * h * w];
+    if out_plane == 0 {
+        return dx;
+    }
+    dx.par_chunks_mut(h * w)
+        .zip(dy.par_chunks(out_plane).zip(idx.par_chunks(out_plane)))
+        .for_each(|(dxp, (dyp, ip))| {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let i = ip[oy * wo + ox] as usize;
+                    dxp[(2 * oy + i / 2) * w + 2 * ox + i % 2] = dyp[oy * wo + ox];
+                }
+            }
+        });
+    dx
+}
+
+/// Recomputes the window indices from the input (used when none were saved).
+fn pool_indices<T: WithDType>(x: &[T], dims: (usize, usize, usize, usize)) -> Vec<WindowIndex> {
+    pool_forward(x, dims).1
+}
+
+/// Forward op; `saved` receives the window indices for the backward pass.
+pub(crate) struct MaxPool2x2Op {
+    saved: Mutex<Option<Arc<Vec<WindowIndex>>>>,
+}
+
+impl MaxPool2x2Op {
+    pub fn new() -> Self {
+        MaxPool2x2Op {
+            saved: Mutex::new(None),
+        }
+    }
+}
+
+impl CustomOp1 for MaxPool2x2Op {
+    fn name(&self) -> &'static str {
+        "viper-max-pool2x2"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let dims = dims_nchw(l)?;
+        let shape = Shape::from((dims.0, dims.1, dims.2 / 2, dims.3 / 2));
+        let store = |idx: Vec<WindowIndex>| {
+            if let Ok(mut slot) = self.saved.lock() {
+                *slot = Some(Arc::new(idx));
+            }
+        };
+        by_float_dtype!(s, s, self.name(), |T| {
+            let (y, idx) = pool_forward(contiguous_slice::<T>(s, l, "max_pool2x2 input")?, dims);
+            store(idx);
+            (y, shape)
+        })
+    }
+
+    fn bwd(&self, x: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+        let indices = self.saved.lock().ok().and_then(|slot| slot.clone());
+        let op = MaxPool2x2BwdOp { indices };
+        Ok(Some(x.apply_op2_no_bwd(&dy.contiguous()?, &op)?))
+    }
+}
+
+/// `dx` from `(x, dy)`, scattering each output gradient to its window's maximum.
+struct MaxPool2x2BwdOp {
+    indices: Option<Arc<Vec<WindowIndex>>>,
+}
+
+impl CustomOp2 for MaxPool2x2BwdOp {
+    fn name(&self) -> &'static str {
+        "viper-max-pool2x2-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = dims_nchw(l1)?;
+        let expect = [dims.0, dims.1, dims.2 / 2, dims.3 / 2];
+        if l2.dims() != expect {
+            candle_core::bail!(
+                "max_pool2x2 backward: gradient shape {:?}, expected {expect:?}",
+                l2.dims()
+            )
+        }
+        let n_out: usize = expect.iter().product();
+        by_float_dtype!(s1, s2, self.name(), |T| {
+            let x = contiguous_slice::<T>(s1, l1, "max_pool2x2 input")?;
+            let dy = contiguous_slice::<T>(s2, l2, "max_pool2x2 output gradient")?;
+            let dx = match &self.indices {
+                Some(idx) if idx.len() == n_out => pool_backward(dy, idx, dims),
+                _ => pool_backward(dy, &pool_indices(x, dims), dims),
+            };
+            (dx, Shape::from(dims))
+        })
+    }
+}

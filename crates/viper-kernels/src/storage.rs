@@ -1,0 +1,46 @@
+//! Helpers shared by the custom ops: typed views of candle CPU storage.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, DType, Layout, Result, WithDType};
+
+/// The contiguous slice of `storage` that `layout` describes; the public functions make their
+/// inputs contiguous first, so anything else is an internal error.
+pub(crate) fn contiguous_slice<'a, T: WithDType>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    what: &str,
+) -> Result<&'a [T]> {
+    let data = T::cpu_storage_as_slice(storage)?;
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("viper-kernels: {what} must be contiguous"),
+    }
+}
+
+/// Fails unless both storages hold the same dtype and it is f32 or f64.
+pub(crate) fn float_dtype(a: &CpuStorage, b: &CpuStorage, op: &str) -> Result<DType> {
+    let (da, db) = (a.dtype(), b.dtype());
+    if da != db {
+        candle_core::bail!("viper-kernels {op}: dtype mismatch {da:?} vs {db:?}");
+    }
+    match da {
+        DType::F32 | DType::F64 => Ok(da),
+        other => {
+            candle_core::bail!("viper-kernels {op}: unsupported dtype {other:?} (f32/f64 only)")
+        }
+    }
+}
+
+/// How to split work between rayon and the GEMM: with at least as many images as threads each
+/// thread takes whole images (single-threaded GEMM, no synchronisation); otherwise images run one
+/// after another and the GEMM itself is parallel.
+pub(crate) fn gemm_parallelism(batch: usize) -> (bool, gemm::Parallelism) {
+    let threads = rayon::current_num_threads();
+    if threads > 1 && batch >= threads {
+        (true, gemm::Parallelism::None)
+    } else if threads > 1 {
+        (false, gemm::Parallelism::Rayon(threads))
+    } else {
+        (false, gemm::Parallelism::None)
+    }
+}
