@@ -40,7 +40,7 @@ pub fn read_matrix_npy(path: &Path) -> Result<(Vec<f32>, usize)> {
     let npy = npyz::NpyFile::new(&bytes[..])
         .map_err(|e| DatasetError::format(path, format!("not a valid .npy file: {e}")))?;
     let shape = npy.shape().to_vec();
-    if npy.dtype().descr() != "<f4" || shape.len() != 2 || shape[0] != shape[1] {
+    if npy.dtype().descr().trim_matches('\'') != "<f4" || shape.len() != 2 || shape[0] != shape[1] {
         return Err(DatasetError::format(path, "expected a square <f4 matrix"));
     }
     let data: Vec<f32> = npy

@@ -115,7 +115,7 @@ pub fn read_depth_npy(path: &Path) -> Result<(Vec<f32>, usize, usize)> {
     let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
     let npy = npyz::NpyFile::new(&bytes[..])
         .map_err(|e| DatasetError::format(path, format!("not a valid .npy file: {e}")))?;
-    let descr = npy.dtype().descr();
+    let descr = npy.dtype().descr().trim_matches('\'').to_string();
     if descr != "<f4" {
         return Err(DatasetError::format(
             path,
