@@ -36,12 +36,8 @@ impl<S: Score> MaxCount<S> {
     #[inline(always)]
     fn all(&mut self, sim: &[[S; LANES]]) {
         for s in sim {
-            for l in 0..LANES {
-                self.best[l] = if s[l] > self.best[l] {
-                    s[l]
-                } else {
-                    self.best[l]
-                };
+            for (best, &v) in self.best.iter_mut().zip(s) {
+                *best = if v > *best { v } else { *best };
             }
         }
     }
