@@ -17,12 +17,15 @@ struct Cli {
 enum Command {
     /// Place-recognition and continual-learning metrics on .npy / JSON inputs.
     Metrics(cli::metrics::MetricsArgs),
+    /// Render the procedural benchmark worlds in the RobotCar, Nordland and TartanAir layouts.
+    Synth(cli::synth::SynthArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Metrics(args) => cli::metrics::run(args),
+        Command::Synth(args) => cli::synth::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

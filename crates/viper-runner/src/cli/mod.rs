@@ -1,3 +1,4 @@
 //! One module per subcommand group; each exposes an `Args` type and `run(args)`.
 
 pub mod metrics;
+pub mod synth;

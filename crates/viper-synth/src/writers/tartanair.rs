@@ -1,0 +1,235 @@
+//! TartanAir-like dataset: five worlds with their own layout and look, several trajectories each
+//! (random walks over the same street or corridor lattice, so they cross one another).
+//!
+//! Layout: `tartanair/<world>/<Easy|Hard>/P<nnn>/{image_left/<%06d>_left.png,
+//! depth_left/<%06d>_left_depth.npy, pose_left.txt}`; depth is float32 z-depth in metres,
+//! poses are `tx ty tz qx qy qz qw` camera→world in NED (x north/forward, y east/right, z down).
+//! The camera rotates about the vertical only (the renderer is 2.5-D); Hard trajectories move
+//! faster, sway in yaw and bob in height.
+
+use std::fmt::Write as _;
+use std::fs;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::camera::{Intrinsics, Pose};
+use crate::config::TartanAirConfig;
+use crate::path::Path as Trajectory;
+use crate::render::render;
+use crate::worlds::{lattice, random_walk, tartanair_world, TARTANAIR_WORLDS};
+use crate::{EnvStats, Sequence};
+
+/// One trajectory: `Easy|Hard`, `P<nnn>`, and its poses.
+pub struct Track {
+    /// `Easy` or `Hard`.
+    pub difficulty: &'static str,
+    /// `P000`, `P001`, …
+    pub name: String,
+    /// Camera poses.
+    pub poses: Vec<Pose>,
+}
+
+/// A world with its trajectories.
+pub struct Scene {
+    /// World name.
+    pub name: &'static str,
+    /// Layout.
+    pub lattice: lattice::Lattice,
+    /// Look.
+    pub look: crate::look::Look,
+    /// Trajectories, Easy first.
+    pub tracks: Vec<Track>,
+}
+
+/// The trajectories this config writes per world, in loader order: `(difficulty, P<nnn>)`.
+pub fn trajectory_names(cfg: &TartanAirConfig) -> Vec<(&'static str, String)> {
+    let easy = (0..cfg.easy).map(|i| ("Easy", format!("P{i:03}")));
+    easy.chain((0..cfg.hard).map(|i| ("Hard", format!("P{i:03}"))))
+        .collect()
+}
+
+/// The test trajectories of the synthetic tree, by the rule used in `datasets-spec/synth-tartanair.toml`:
+/// in every world, the last Easy and the last Hard trajectory.
+pub fn test_trajectories(cfg: &TartanAirConfig) -> Vec<String> {
+    let mut out = Vec::new();
+    for world in TARTANAIR_WORLDS {
+        if cfg.easy > 0 {
+            out.push(format!("{world}/Easy/P{:03}", cfg.easy - 1));
+        }
+        if cfg.hard > 0 {
+            out.push(format!("{world}/Hard/P{:03}", cfg.hard - 1));
+        }
+    }
+    out
+}
+
+/// Builds the five worlds and their trajectories for `seed`.
+pub fn scenes(cfg: &TartanAirConfig, seed: u64) -> Vec<Scene> {
+    TARTANAIR_WORLDS
+        .iter()
+        .enumerate()
+        .filter_map(|(wi, &name)| {
+            let (spec, look, cam_h) = tartanair_world(name)?;
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(seed ^ (0x5441_5254 + wi as u64 * 0x1_0000_0001));
+            let lat = lattice::build(&spec, &mut rng);
+            let names = trajectory_names(cfg);
+            let mut walks: Vec<Vec<(usize, usize)>> = Vec::new();
+            let tracks = names
+                .into_iter()
+                .enumerate()
+                .map(|(ti, (difficulty, tname))| {
+                    let hard = difficulty == "Hard";
+                    let step = lat.period() * if hard { 0.13 } else { 0.08 };
+                    let len = step * cfg.frames as f64;
+                    // The last Hard trajectory follows the last Easy one for a while (both are
+                    // test trajectories: revisits in the test set); the others follow their
+                    // predecessor with probability 0.7.
+                    let follow = if hard && ti + 1 == cfg.easy + cfg.hard && cfg.easy > 0 {
+                        walks.get(cfg.easy - 1)
+                    } else if ti > 0 && rng.random::<f64>() < 0.7 {
+                        walks.last()
+                    } else {
+                        None
+                    };
+                    let walk = random_walk(&lat, len, follow.map(|w| w.as_slice()), &mut rng);
+                    let nodes: Vec<[f64; 2]> = walk.iter().map(|&(a, b)| lat.node(a, b)).collect();
+                    walks.push(walk);
+                    let path = Trajectory::rounded(&nodes, 0.8 * lat.street_half(), false);
+                    let lateral = rng.random_range(-0.3..0.3) * lat.street_half();
+                    let (sway, bob) = if hard {
+                        (25f64.to_radians(), 0.3)
+                    } else {
+                        (5f64.to_radians(), 0.0)
+                    };
+                    let (ph1, ph2) = (rng.random_range(0.0..6.3), rng.random_range(0.0..6.3));
+                    let start = rng.random_range(0.0..0.5) * lat.period();
+                    let poses = (0..cfg.frames)
+                        .map(|i| {
+                            let s = start + i as f64 * step;
+                            let (p, yaw) = path.pose(s);
+                            let (rn, re) = (-yaw.sin(), yaw.cos());
+                            let x = i as f64 / 30.0 * std::f64::consts::TAU;
+                            Pose {
+                                n: p[0] + rn * lateral,
+                                e: p[1] + re * lateral,
+                                height: cam_h + bob * (x * 1.3 + ph2).sin(),
+                                yaw: crate::writers::robotcar::wrap(yaw + sway * (x + ph1).sin()),
+                            }
+                        })
+                        .collect();
+                    Track {
+                        difficulty,
+                        name: tname,
+                        poses,
+                    }
+                })
+                .collect();
+            Some(Scene {
+                name,
+                lattice: lat,
+                look,
+                tracks,
+            })
+        })
+        .collect()
+}
+
+/// Intrinsics of the TartanAir-like camera: 90° horizontal field of view, fx = fy = W/2.
+pub fn intrinsics(cfg: &TartanAirConfig) -> Intrinsics {
+    Intrinsics::with_focal(
+        cfg.image_size[0],
+        cfg.image_size[1],
+        0.5 * cfg.image_size[1] as f32,
+    )
+}
+
+/// NED position and scalar-last quaternion (camera→world) of a pose: yaw about NED z (down).
+pub fn ned_pose(p: &Pose) -> [f64; 7] {
+    let (s, c) = (0.5 * p.yaw).sin_cos();
+    [p.n, p.e, -p.height, 0.0, 0.0, s, c]
+}
+
+/// The `pose_left.txt` text of a trajectory.
+pub fn pose_file(poses: &[Pose]) -> String {
+    let mut out = String::new();
+    for p in poses {
+        let v = ned_pose(p);
+        let line: Vec<String> = v.iter().map(|x| super::fmt_e18(*x)).collect();
+        let _ = writeln!(out, "{}", line.join(" "));
+    }
+    out
+}
+
+/// Writes the dataset into `root` (the staging directory standing for `tartanair/`).
+pub fn write(
+    root: &Path,
+    cfg: &TartanAirConfig,
+    seed: u64,
+    pb: &indicatif::ProgressBar,
+) -> Result<Vec<EnvStats>> {
+    let k = intrinsics(cfg);
+    let mut stats = Vec::new();
+    for (wi, scene) in scenes(cfg, seed).iter().enumerate() {
+        let mut seqs = Vec::new();
+        for (ti, track) in scene.tracks.iter().enumerate() {
+            let dir = root
+                .join(scene.name)
+                .join(track.difficulty)
+                .join(&track.name);
+            let (img, dep) = (dir.join("image_left"), dir.join("depth_left"));
+            super::mkdirs(&img)?;
+            super::mkdirs(&dep)?;
+            fs::write(dir.join("pose_left.txt"), pose_file(&track.poses))
+                .with_context(|| format!("cannot write {}", dir.join("pose_left.txt").display()))?;
+            let noise_base = (seed as u32) ^ ((wi * 16 + ti) as u32 + 1).wrapping_mul(0xC2B2_AE35);
+            track
+                .poses
+                .par_iter()
+                .enumerate()
+                .try_for_each(|(i, pose)| {
+                    let frame = render(
+                        &scene.lattice.world,
+                        &scene.look,
+                        &k,
+                        pose,
+                        noise_base.wrapping_add(i as u32),
+                    );
+                    super::write_png(
+                        &img.join(format!("{i:06}_left.png")),
+                        frame.width,
+                        frame.height,
+                        3,
+                        &frame.rgb,
+                    )?;
+                    super::write_npy_f32(
+                        &dep.join(format!("{i:06}_left_depth.npy")),
+                        frame.height,
+                        frame.width,
+                        &frame.depth,
+                    )?;
+                    pb.inc(1);
+                    anyhow::Ok(())
+                })?;
+            seqs.push(Sequence {
+                name: format!("{}/{}", track.difficulty, track.name),
+                frames: track.poses.len(),
+            });
+        }
+        stats.push(EnvStats {
+            env: scene.name.to_string(),
+            split: "all".to_string(),
+            sequences: seqs,
+        });
+    }
+    Ok(stats)
+}
+
+/// Frames the writer will render for `cfg`.
+pub fn frame_count(cfg: &TartanAirConfig) -> usize {
+    TARTANAIR_WORLDS.len() * (cfg.easy + cfg.hard) * cfg.frames
+}
