@@ -8,7 +8,7 @@ use crate::profile::{BackboneKind, ModelProfile};
 use crate::store::{is_buffer, ParamStore};
 use crate::vgg::Vgg19Features;
 use crate::vit::DinoVit;
-use crate::weights::{read_checked, write_atomic};
+use crate::weights::{read_checked, read_metadata, write_atomic};
 use anyhow::{bail, Context};
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
@@ -302,14 +302,7 @@ impl Model {
     /// Load a whole model saved by [`Self::save`]: every tensor must be present with its
     /// shape, and no other tensor may be in the file.
     pub fn load(&self, path: &Path) -> anyhow::Result<()> {
-        let file = read_checked(
-            path,
-            &self.expected_shapes(&|_| true),
-            self.dtype,
-            &self.device,
-            &|_| false,
-        )?;
-        if let Some(agg) = file.metadata.get(META_AGGREGATOR) {
+        if let Some(agg) = read_metadata(path)?.get(META_AGGREGATOR) {
             if agg != self.aggregator.name() {
                 bail!(
                     "{}: saved with aggregator '{agg}', but the model uses '{}'",
@@ -318,6 +311,8 @@ impl Model {
                 );
             }
         }
+        let all = self.expected_shapes(&|_| true);
+        let file = read_checked(path, &all, self.dtype, &self.device, &|_| false)?;
         if !file.unexpected.is_empty() {
             bail!(
                 "{}: tensor(s) not in this model: {}",

@@ -129,3 +129,46 @@ pub fn write_atomic(
         .map_err(|e| anyhow::anyhow!("cannot write {}: {}", path.display(), e.error))?;
     Ok(())
 }
+
+/// The string metadata of a safetensors file (reads only the header).
+pub fn read_metadata(path: &Path) -> anyhow::Result<HashMap<String, String>> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path)
+        .with_context(|| format!("cannot read weights {}", path.display()))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(|_| {
+        anyhow::anyhow!(
+            "{}: not a valid safetensors file (too short)",
+            path.display()
+        )
+    })?;
+    let n = u64::from_le_bytes(len);
+    if n > 100_000_000 {
+        bail!(
+            "{}: not a valid safetensors file (header of {n} bytes)",
+            path.display()
+        );
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header).map_err(|_| {
+        anyhow::anyhow!(
+            "{}: not a valid safetensors file (truncated header)",
+            path.display()
+        )
+    })?;
+    let json: serde_json::Value = serde_json::from_slice(&header).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: not a valid safetensors file (header: {e})",
+            path.display()
+        )
+    })?;
+    let mut out = HashMap::new();
+    if let Some(meta) = json.get("__metadata__").and_then(|m| m.as_object()) {
+        for (k, v) in meta {
+            if let Some(s) = v.as_str() {
+                out.insert(k.clone(), s.to_string());
+            }
+        }
+    }
+    Ok(out)
+}
