@@ -17,6 +17,8 @@ struct Cli {
 enum Command {
     /// Place-recognition and continual-learning metrics on .npy / JSON inputs.
     Metrics(cli::metrics::MetricsArgs),
+    /// Inspect a dataset tree (info) and export relevance matrices (relevance).
+    Dataset(cli::dataset::DatasetArgs),
     /// Render the procedural benchmark worlds in the RobotCar, Nordland and TartanAir layouts.
     Synth(cli::synth::SynthArgs),
 }
@@ -25,6 +27,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Metrics(args) => cli::metrics::run(args),
+        Command::Dataset(args) => cli::dataset::run(args),
         Command::Synth(args) => cli::synth::run(args),
     };
     match result {

@@ -1,4 +1,5 @@
 //! One module per subcommand group; each exposes an `Args` type and `run(args)`.
 
+pub mod dataset;
 pub mod metrics;
 pub mod synth;
