@@ -4,9 +4,11 @@
 //! * [`optim`]: SGD with momentum, PyTorch semantics (candle-nn's SGD has no momentum).
 //! * [`run`]: run identity and hash, run directory layout, `result.json` schema.
 //! * [`atomic`]: atomic file writes for results and checkpoints.
+//! * [`npy`]: 2-D float `.npy` matrices (descriptors, similarity, relevance) with clear errors.
 #![warn(missing_docs)]
 
 pub mod atomic;
 pub mod method;
+pub mod npy;
 pub mod optim;
 pub mod run;
