@@ -202,13 +202,8 @@ impl RelevanceRule {
                     world: wb,
                     frame: fb,
                 },
-            ) => {
-                if wa == wb {
-                    siou(fa, fb)
-                } else {
-                    0.0
-                }
-            }
+            ) if wa == wb => siou(fa, fb),
+            // Other worlds, or geometries of another format.
             _ => 0.0,
         }
     }

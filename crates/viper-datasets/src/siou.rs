@@ -178,7 +178,8 @@ pub fn overlap(src: &CovisFrame, dst: &CovisFrame) -> Overlap {
         }
         // Step 6: align_corners=True sample at (u, v).
         let d2 = sample_zero_padded(&dst.depth, h, w, u, v);
-        if !(c <= d2 + OCCLUSION_EPS) {
+        let occluded = c > d2 + OCCLUSION_EPS;
+        if occluded || d2.is_nan() {
             continue;
         }
         valid += 1;

@@ -45,7 +45,7 @@ pub fn parse_pose_file(text: &str, path: &Path) -> Result<Vec<[f64; 7]>> {
             ));
         }
         let norm = (pose[3..].iter().map(|q| q * q).sum::<f64>()).sqrt();
-        if !(norm > 1e-6) {
+        if norm <= 1e-6 {
             return Err(DatasetError::parse(
                 path,
                 line_no,
