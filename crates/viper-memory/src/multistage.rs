@@ -134,6 +134,7 @@ pub enum Stage {
 /// a frame newly written to the sensory FIFO costs `2·len − 1` relevance calls.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(bound(serialize = "T: Serialize", deserialize = "T: Deserialize<'de>"))]
+#[serde(try_from = "MultiStageRepr<T>")]
 pub struct MultiStageBank<T> {
     config: MultiStageConfig,
     store: SlotStore<T>,
@@ -297,5 +298,57 @@ impl<T> ReplayMemory<T> for MultiStageBank<T> {
 
     fn store(&self) -> &SlotStore<T> {
         &self.store
+    }
+}
+
+/// Deserialised form, checked before it becomes a [`MultiStageBank`].
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MultiStageRepr<T> {
+    config: MultiStageConfig,
+    store: SlotStore<T>,
+    sensory_head: usize,
+    sensory_len: usize,
+    working_len: usize,
+    long_term_len: usize,
+    seen: u64,
+    offered: u64,
+}
+
+impl<T> TryFrom<MultiStageRepr<T>> for MultiStageBank<T> {
+    type Error = String;
+
+    fn try_from(r: MultiStageRepr<T>) -> Result<Self, String> {
+        let c = r.config;
+        c.validate()
+            .map_err(|e| format!("multi-stage snapshot: {e}"))?;
+        let bank = MultiStageBank {
+            config: c,
+            store: r.store,
+            sensory_head: r.sensory_head,
+            sensory_len: r.sensory_len,
+            working_len: r.working_len,
+            long_term_len: r.long_term_len,
+            seen: r.seen,
+            offered: r.offered,
+        };
+        let fits = bank.store.capacity() == c.sensory + c.working + c.long_term
+            && bank.sensory_head < c.sensory
+            && bank.sensory_len <= c.sensory
+            && bank.working_len <= c.working
+            && bank.long_term_len <= c.long_term
+            && bank.offered <= bank.seen;
+        if !fits {
+            return Err("multi-stage snapshot: stage sizes do not fit the configuration".into());
+        }
+        let mut expected: Vec<usize> = [Stage::Sensory, Stage::Working, Stage::LongTerm]
+            .into_iter()
+            .flat_map(|s| bank.stage_slots(s))
+            .collect();
+        expected.sort_unstable();
+        if bank.store.occupied_slots() != expected {
+            return Err("multi-stage snapshot: occupied slots do not match the stage sizes".into());
+        }
+        Ok(bank)
     }
 }

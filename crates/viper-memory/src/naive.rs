@@ -25,6 +25,7 @@ impl Default for NaiveQueueConfig {
 /// environments (AirLoop builds a fresh memory per environment).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(bound(serialize = "T: Serialize", deserialize = "T: Deserialize<'de>"))]
+#[serde(try_from = "NaiveQueueRepr<T>")]
 pub struct NaiveQueue<T> {
     store: SlotStore<T>,
     /// Slot of the next write.
@@ -80,5 +81,43 @@ impl<T> ReplayMemory<T> for NaiveQueue<T> {
 
     fn store(&self) -> &SlotStore<T> {
         &self.store
+    }
+}
+
+/// Deserialised form, checked before it becomes a [`NaiveQueue`].
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NaiveQueueRepr<T> {
+    store: SlotStore<T>,
+    next: usize,
+}
+
+impl<T> TryFrom<NaiveQueueRepr<T>> for NaiveQueue<T> {
+    type Error = String;
+
+    fn try_from(repr: NaiveQueueRepr<T>) -> Result<Self, String> {
+        let cap = repr.store.capacity();
+        if cap == 0 || repr.next >= cap {
+            return Err(format!(
+                "naive queue snapshot: next slot {} outside capacity {cap}",
+                repr.next
+            ));
+        }
+        // the ring fills slots 0, 1, … in order, so until it is full they are 0..len
+        let len = repr.store.len();
+        let expected: Vec<usize> = if len == cap {
+            (0..cap).collect()
+        } else {
+            (0..len).collect()
+        };
+        if repr.store.occupied_slots() != expected || (len < cap && repr.next != len) {
+            return Err(
+                "naive queue snapshot: occupied slots do not match the ring position".into(),
+            );
+        }
+        Ok(NaiveQueue {
+            store: repr.store,
+            next: repr.next,
+        })
     }
 }

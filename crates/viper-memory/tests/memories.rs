@@ -457,6 +457,47 @@ fn snapshots_keep_nan_and_infinite_relevance_and_reject_bad_matrices() {
         err.contains("relevance matrix has 8 entries, expected 3×3"),
         "{err}"
     );
+    let mut value: serde_json::Value = serde_json::from_str(&json).unwrap();
+    value["next"] = 7.into();
+    let err = serde_json::from_value::<NaiveQueue<Frame>>(value)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("next slot 7 outside capacity 3"), "{err}");
+}
+
+#[test]
+fn inconsistent_bank_snapshots_are_rejected() {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut bank = bank(3, 2, 2);
+    bank.insert_batch(frames(0, 0..4), &nordland, &mut rng);
+    let value = serde_json::to_value(&bank).unwrap();
+    for (field, bad) in [
+        ("sensory_len", 2),
+        ("working_len", 3),
+        ("sensory_head", 3),
+        ("long_term_len", 1),
+    ] {
+        let mut corrupt = value.clone();
+        corrupt[field] = bad.into();
+        let err = serde_json::from_value::<MultiStageBank<Frame>>(corrupt)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("multi-stage snapshot"),
+            "{field} = {bad}: {err}"
+        );
+    }
+    let mut corrupt = value.clone();
+    corrupt["config"]["long_term"] = 5.into();
+    assert!(
+        serde_json::from_value::<MultiStageBank<Frame>>(corrupt).is_err(),
+        "capacity mismatch"
+    );
+    let restored: MultiStageBank<Frame> = serde_json::from_value(value).unwrap();
+    assert_eq!(
+        restored.stage_items(Stage::Sensory),
+        frames(0, 1..4).iter().collect::<Vec<_>>()
+    );
 }
 
 #[test]
