@@ -5,7 +5,6 @@
 //! `r0..r1` has `nt = (r1 - r0)·W_out` pixels and its im2col matrix is `[K, nt]`, row-major.
 //! Tiles keep that matrix in L2 instead of materialising it for the whole image.
 
-use crate::storage::gemm_parallelism;
 use candle_core::WithDType;
 use rayon::prelude::*;
 
@@ -113,8 +112,16 @@ impl ConvGeom {
     }
 }
 
-/// Fills `col` (`[K, nt]`) with the patches of output rows `r0..r1` of one image.
-fn im2col<T: WithDType>(x: &[T], g: &ConvGeom, r0: usize, r1: usize, col: &mut [T]) {
+/// Fills columns `off..off + nt` of every row of `col` (row length `ld`, `K` rows) with the
+/// patches of output rows `r0..r1` of one image (`nt = (r1 - r0)·W_out`).
+fn im2col<T: WithDType>(
+    x: &[T],
+    g: &ConvGeom,
+    (r0, r1): (usize, usize),
+    col: &mut [T],
+    ld: usize,
+    off: usize,
+) {
     let nt = (r1 - r0) * g.wo;
     let zero = T::from_f64(0.0);
     let plane_len = g.h * g.w;
@@ -122,7 +129,7 @@ fn im2col<T: WithDType>(x: &[T], g: &ConvGeom, r0: usize, r1: usize, col: &mut [
         let plane = &x[ci * plane_len..(ci + 1) * plane_len];
         for ki in 0..g.kh {
             for kj in 0..g.kw {
-                let row = ((ci * g.kh + ki) * g.kw + kj) * nt;
+                let row = ((ci * g.kh + ki) * g.kw + kj) * ld + off;
                 let dst = &mut col[row..row + nt];
                 let (lo, hi) = g.valid_cols(kj);
                 for oy in r0..r1 {
@@ -148,15 +155,23 @@ fn im2col<T: WithDType>(x: &[T], g: &ConvGeom, r0: usize, r1: usize, col: &mut [
     }
 }
 
-/// Adds the patch gradients `col` (`[K, nt]`, output rows `r0..r1`) back into one image `dx`.
-fn col2im_add<T: WithDType>(col: &[T], g: &ConvGeom, r0: usize, r1: usize, dx: &mut [T]) {
+/// Adds the patch gradients in columns `off..off + nt` of `col` (row length `ld`; output rows
+/// `r0..r1`) back into one image `dx`.
+fn col2im_add<T: WithDType>(
+    col: &[T],
+    ld: usize,
+    off: usize,
+    g: &ConvGeom,
+    (r0, r1): (usize, usize),
+    dx: &mut [T],
+) {
     let nt = (r1 - r0) * g.wo;
     let plane_len = g.h * g.w;
     for ci in 0..g.c_in {
         let plane = &mut dx[ci * plane_len..(ci + 1) * plane_len];
         for ki in 0..g.kh {
             for kj in 0..g.kw {
-                let row = ((ci * g.kh + ki) * g.kw + kj) * nt;
+                let row = ((ci * g.kh + ki) * g.kw + kj) * ld + off;
                 let src_rows = &col[row..row + nt];
                 let (lo, hi) = g.valid_cols(kj);
                 for oy in r0..r1 {
@@ -225,105 +240,281 @@ unsafe fn gemm_into<T: WithDType>(
     }
 }
 
-/// One image of the forward pass: `y_img = W · im2col(x_img)`.
-fn forward_image<T: WithDType>(
+/// Per-worker scratch: the im2col matrix and a `[C_out, pixels]` staging matrix.
+struct Scratch<T> {
+    col: Vec<T>,
+    tmp: Vec<T>,
+}
+
+impl<T> Default for Scratch<T> {
+    fn default() -> Self {
+        Scratch {
+            col: Vec::new(),
+            tmp: Vec::new(),
+        }
+    }
+}
+
+/// How a batch is split: `per_unit` images per work unit (several small images are packed into
+/// one GEMM so that its `n` stays large), units spread over rayon when there are enough of
+/// them, otherwise run in turn with a parallel GEMM.
+fn plan(g: &ConvGeom) -> (usize, bool, gemm::Parallelism) {
+    let threads = rayon::current_num_threads().max(1);
+    let hw = g.ho * g.wo;
+    let per_unit = if hw == 0 || hw >= MIN_TILE_PIXELS {
+        1
+    } else {
+        MIN_TILE_PIXELS
+            .div_ceil(hw)
+            .min(g.batch.div_ceil(threads))
+            .max(1)
+    };
+    let units = g.batch.div_ceil(per_unit);
+    match threads {
+        1 => (per_unit, false, gemm::Parallelism::None),
+        t if units >= t => (per_unit, true, gemm::Parallelism::None),
+        t => (per_unit, false, gemm::Parallelism::Rayon(t)),
+    }
+}
+
+/// Copies the `[C_out, hw]` blocks of consecutive images into one `[C_out, imgs·hw]` matrix.
+fn pack_images<T: WithDType>(g: &ConvGeom, images: &[T], packed: &mut Vec<T>) {
+    let (hw, out) = (g.ho * g.wo, g.out_image());
+    let imgs = images.len() / out;
+    let nt = imgs * hw;
+    packed.resize(g.c_out * nt, T::from_f64(0.0));
+    for j in 0..imgs {
+        for co in 0..g.c_out {
+            let a = j * out + co * hw;
+            let b = co * nt + j * hw;
+            packed[b..b + hw].copy_from_slice(&images[a..a + hw]);
+        }
+    }
+}
+
+/// Forward of one unit: `y = W · im2col(x)`.
+fn forward_unit<T: WithDType>(
     g: &ConvGeom,
-    x_img: &[T],
+    x: &[T],
     wt: &[T],
-    y_img: &mut [T],
-    col: &mut Vec<T>,
+    y: &mut [T],
+    s: &mut Scratch<T>,
     par: gemm::Parallelism,
 ) {
-    let (k, hw_out) = (g.k(), g.ho * g.wo);
-    for (r0, r1) in g.tiles() {
-        let nt = (r1 - r0) * g.wo;
-        let rhs = if g.is_pointwise() {
-            &x_img[r0 * g.wo..]
-        } else {
-            col.resize(k * nt, T::from_f64(0.0));
-            im2col(x_img, g, r0, r1, col);
-            &col[..]
-        };
-        let rhs_rs = if g.is_pointwise() { hw_out } else { nt };
-        // SAFETY: y_img holds c_out rows of hw_out; tile columns r0·wo..r1·wo are in range;
-        // wt is [c_out, k]; rhs is [k, nt] with row stride rhs_rs.
-        unsafe {
-            gemm_into(
-                (g.c_out, nt, k),
-                y_img[r0 * g.wo..].as_mut_ptr(),
-                hw_out,
-                false,
-                wt.as_ptr(),
-                (k, 1),
-                rhs.as_ptr(),
-                (rhs_rs, 1),
-                par,
-            )
+    let (k, hw) = (g.k(), g.ho * g.wo);
+    let imgs = y.len() / g.out_image();
+    let zero = T::from_f64(0.0);
+    if imgs == 1 {
+        for (r0, r1) in g.tiles() {
+            let nt = (r1 - r0) * g.wo;
+            let (rhs, rhs_rs) = if g.is_pointwise() {
+                (&x[r0 * g.wo..], hw)
+            } else {
+                s.col.resize(k * nt, zero);
+                im2col(x, g, (r0, r1), &mut s.col, nt, 0);
+                (&s.col[..], nt)
+            };
+            // SAFETY: y holds c_out rows of hw, tile columns r0·wo..r1·wo; wt is [c_out, k];
+            // rhs is [k, nt] with row stride rhs_rs.
+            unsafe {
+                gemm_into(
+                    (g.c_out, nt, k),
+                    y[r0 * g.wo..].as_mut_ptr(),
+                    hw,
+                    false,
+                    wt.as_ptr(),
+                    (k, 1),
+                    rhs.as_ptr(),
+                    (rhs_rs, 1),
+                    par,
+                )
+            }
         }
+        return;
+    }
+    let nt = imgs * hw;
+    s.col.resize(k * nt, zero);
+    for j in 0..imgs {
+        im2col(&x[j * g.in_image()..], g, (0, g.ho), &mut s.col, nt, j * hw);
+    }
+    s.tmp.resize(g.c_out * nt, zero);
+    // SAFETY: tmp is [c_out, nt], wt [c_out, k], col [k, nt], all row-major.
+    unsafe {
+        gemm_into(
+            (g.c_out, nt, k),
+            s.tmp.as_mut_ptr(),
+            nt,
+            false,
+            wt.as_ptr(),
+            (k, 1),
+            s.col.as_ptr(),
+            (nt, 1),
+            par,
+        )
+    }
+    for j in 0..imgs {
+        for co in 0..g.c_out {
+            let a = j * g.out_image() + co * hw;
+            y[a..a + hw].copy_from_slice(&s.tmp[co * nt + j * hw..co * nt + (j + 1) * hw]);
+        }
+    }
+}
+
+/// Input gradient of one unit: `dx = col2im(Wᵀ · dy)`.
+fn grad_input_unit<T: WithDType>(
+    g: &ConvGeom,
+    dy: &[T],
+    wt: &[T],
+    dx: &mut [T],
+    s: &mut Scratch<T>,
+    par: gemm::Parallelism,
+) {
+    let (k, hw) = (g.k(), g.ho * g.wo);
+    let imgs = dy.len() / g.out_image();
+    let zero = T::from_f64(0.0);
+    if imgs == 1 {
+        for (r0, r1) in g.tiles() {
+            let nt = (r1 - r0) * g.wo;
+            let pointwise = g.is_pointwise();
+            let (dst, dst_rs) = if pointwise {
+                (dx[r0 * g.wo..].as_mut_ptr(), hw)
+            } else {
+                s.col.resize(k * nt, zero);
+                (s.col.as_mut_ptr(), nt)
+            };
+            // SAFETY: Wᵀ is read from the [c_out, k] kernel with strides (1, k); dy tile
+            // columns r0·wo..r1·wo of c_out rows of hw; dst is [k, nt] with row stride dst_rs.
+            unsafe {
+                gemm_into(
+                    (k, nt, g.c_out),
+                    dst,
+                    dst_rs,
+                    false,
+                    wt.as_ptr(),
+                    (1, k),
+                    dy[r0 * g.wo..].as_ptr(),
+                    (hw, 1),
+                    par,
+                )
+            }
+            if !pointwise {
+                col2im_add(&s.col, nt, 0, g, (r0, r1), dx);
+            }
+        }
+        return;
+    }
+    let nt = imgs * hw;
+    pack_images(g, dy, &mut s.tmp);
+    s.col.resize(k * nt, zero);
+    // SAFETY: col is [k, nt]; Wᵀ read with strides (1, k); tmp is [c_out, nt].
+    unsafe {
+        gemm_into(
+            (k, nt, g.c_out),
+            s.col.as_mut_ptr(),
+            nt,
+            false,
+            wt.as_ptr(),
+            (1, k),
+            s.tmp.as_ptr(),
+            (nt, 1),
+            par,
+        )
+    }
+    for j in 0..imgs {
+        col2im_add(
+            &s.col,
+            nt,
+            j * hw,
+            g,
+            (0, g.ho),
+            &mut dx[j * g.in_image()..],
+        );
+    }
+}
+
+/// Weight-gradient contribution of one unit: `dw += dy · im2col(x)ᵀ`.
+fn grad_weight_unit<T: WithDType>(
+    g: &ConvGeom,
+    x: &[T],
+    dy: &[T],
+    dw: &mut [T],
+    s: &mut Scratch<T>,
+    par: gemm::Parallelism,
+) {
+    let (k, hw) = (g.k(), g.ho * g.wo);
+    let imgs = dy.len() / g.out_image();
+    let zero = T::from_f64(0.0);
+    if imgs == 1 {
+        for (r0, r1) in g.tiles() {
+            let nt = (r1 - r0) * g.wo;
+            let (rhs, rhs_cs) = if g.is_pointwise() {
+                (&x[r0 * g.wo..], hw)
+            } else {
+                s.col.resize(k * nt, zero);
+                im2col(x, g, (r0, r1), &mut s.col, nt, 0);
+                (&s.col[..], nt)
+            };
+            // SAFETY: dy tile is [c_out, nt] with row stride hw; the transposed patch matrix
+            // is read with strides (1, rhs_cs) from a [k, ·] buffer; dw is [c_out, k].
+            unsafe {
+                gemm_into(
+                    (g.c_out, k, nt),
+                    dw.as_mut_ptr(),
+                    k,
+                    true,
+                    dy[r0 * g.wo..].as_ptr(),
+                    (hw, 1),
+                    rhs.as_ptr(),
+                    (1, rhs_cs),
+                    par,
+                )
+            }
+        }
+        return;
+    }
+    let nt = imgs * hw;
+    s.col.resize(k * nt, zero);
+    for j in 0..imgs {
+        im2col(&x[j * g.in_image()..], g, (0, g.ho), &mut s.col, nt, j * hw);
+    }
+    pack_images(g, dy, &mut s.tmp);
+    // SAFETY: tmp is [c_out, nt]; colᵀ read with strides (1, nt) from [k, nt]; dw [c_out, k].
+    unsafe {
+        gemm_into(
+            (g.c_out, k, nt),
+            dw.as_mut_ptr(),
+            k,
+            true,
+            s.tmp.as_ptr(),
+            (nt, 1),
+            s.col.as_ptr(),
+            (1, nt),
+            par,
+        )
     }
 }
 
 /// Forward convolution of a whole batch.
 pub(crate) fn conv_forward<T: WithDType>(g: &ConvGeom, x: &[T], wt: &[T]) -> Vec<T> {
     let mut y = vec![T::from_f64(0.0); g.batch * g.out_image()];
-    if g.out_image() == 0 {
+    if g.out_image() == 0 || g.in_image() == 0 {
         return y;
     }
-    let (by_image, par) = gemm_parallelism(g.batch);
-    let x_imgs = x.chunks(g.in_image().max(1));
-    if by_image {
-        y.par_chunks_mut(g.out_image())
-            .zip(x_imgs.collect::<Vec<_>>())
-            .for_each_init(Vec::new, |col, (y_img, x_img)| {
-                forward_image(g, x_img, wt, y_img, col, par)
+    let (per, parallel, par) = plan(g);
+    let (x_len, y_len) = (per * g.in_image(), per * g.out_image());
+    if parallel {
+        y.par_chunks_mut(y_len)
+            .zip(x.par_chunks(x_len))
+            .for_each_init(Scratch::default, |s, (yu, xu)| {
+                forward_unit(g, xu, wt, yu, s, par)
             });
     } else {
-        let mut col = Vec::new();
-        for (y_img, x_img) in y.chunks_mut(g.out_image()).zip(x_imgs) {
-            forward_image(g, x_img, wt, y_img, &mut col, par);
+        let mut s = Scratch::default();
+        for (yu, xu) in y.chunks_mut(y_len).zip(x.chunks(x_len)) {
+            forward_unit(g, xu, wt, yu, &mut s, par);
         }
     }
     y
-}
-
-/// One image of the input gradient: `dx_img = col2im(Wᵀ · dy_img)`.
-fn grad_input_image<T: WithDType>(
-    g: &ConvGeom,
-    dy_img: &[T],
-    wt: &[T],
-    dx_img: &mut [T],
-    col: &mut Vec<T>,
-    par: gemm::Parallelism,
-) {
-    let (k, hw_out) = (g.k(), g.ho * g.wo);
-    for (r0, r1) in g.tiles() {
-        let nt = (r1 - r0) * g.wo;
-        let pointwise = g.is_pointwise();
-        let (dst, dst_rs) = if pointwise {
-            (dx_img[r0 * g.wo..].as_mut_ptr(), hw_out)
-        } else {
-            col.resize(k * nt, T::from_f64(0.0));
-            (col.as_mut_ptr(), nt)
-        };
-        // SAFETY: Wᵀ is read from the [c_out, k] kernel with strides (1, k); dy tile columns
-        // r0·wo..r1·wo of c_out rows of hw_out; dst is [k, nt] with row stride dst_rs.
-        unsafe {
-            gemm_into(
-                (k, nt, g.c_out),
-                dst,
-                dst_rs,
-                false,
-                wt.as_ptr(),
-                (1, k),
-                dy_img[r0 * g.wo..].as_ptr(),
-                (hw_out, 1),
-                par,
-            )
-        }
-        if !pointwise {
-            col2im_add(col, g, r0, r1, dx_img);
-        }
-    }
 }
 
 /// Gradient of the loss with respect to the input.
@@ -332,58 +523,21 @@ pub(crate) fn conv_grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], wt: &[T]) ->
     if g.in_image() == 0 || g.out_image() == 0 {
         return dx;
     }
-    let (by_image, par) = gemm_parallelism(g.batch);
-    let dy_imgs = dy.chunks(g.out_image());
-    if by_image {
-        dx.par_chunks_mut(g.in_image())
-            .zip(dy_imgs.collect::<Vec<_>>())
-            .for_each_init(Vec::new, |col, (dx_img, dy_img)| {
-                grad_input_image(g, dy_img, wt, dx_img, col, par)
+    let (per, parallel, par) = plan(g);
+    let (x_len, y_len) = (per * g.in_image(), per * g.out_image());
+    if parallel {
+        dx.par_chunks_mut(x_len)
+            .zip(dy.par_chunks(y_len))
+            .for_each_init(Scratch::default, |s, (dxu, dyu)| {
+                grad_input_unit(g, dyu, wt, dxu, s, par)
             });
     } else {
-        let mut col = Vec::new();
-        for (dx_img, dy_img) in dx.chunks_mut(g.in_image()).zip(dy_imgs) {
-            grad_input_image(g, dy_img, wt, dx_img, &mut col, par);
+        let mut s = Scratch::default();
+        for (dxu, dyu) in dx.chunks_mut(x_len).zip(dy.chunks(y_len)) {
+            grad_input_unit(g, dyu, wt, dxu, &mut s, par);
         }
     }
     dx
-}
-
-/// One image's contribution to the weight gradient: `dw += dy_img · im2col(x_img)ᵀ`.
-fn grad_weight_image<T: WithDType>(
-    g: &ConvGeom,
-    x_img: &[T],
-    dy_img: &[T],
-    dw: &mut [T],
-    col: &mut Vec<T>,
-    par: gemm::Parallelism,
-) {
-    let (k, hw_out) = (g.k(), g.ho * g.wo);
-    for (r0, r1) in g.tiles() {
-        let nt = (r1 - r0) * g.wo;
-        let (rhs, rhs_cs) = if g.is_pointwise() {
-            (&x_img[r0 * g.wo..], hw_out)
-        } else {
-            col.resize(k * nt, T::from_f64(0.0));
-            im2col(x_img, g, r0, r1, col);
-            (&col[..], nt)
-        };
-        // SAFETY: dy tile is [c_out, nt] with row stride hw_out; the transposed patch matrix
-        // is read with strides (1, rhs_cs) from a [k, ·] buffer; dw is [c_out, k].
-        unsafe {
-            gemm_into(
-                (g.c_out, k, nt),
-                dw.as_mut_ptr(),
-                k,
-                true,
-                dy_img[r0 * g.wo..].as_ptr(),
-                (hw_out, 1),
-                rhs.as_ptr(),
-                (1, rhs_cs),
-                par,
-            )
-        }
-    }
 }
 
 /// Gradient of the loss with respect to the kernel, summed over the batch.
@@ -393,19 +547,16 @@ pub(crate) fn conv_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) ->
     if g.in_image() == 0 || g.out_image() == 0 {
         return vec![zero; len];
     }
-    let (by_image, par) = gemm_parallelism(g.batch);
-    let pairs: Vec<(&[T], &[T])> = x
-        .chunks(g.in_image())
-        .zip(dy.chunks(g.out_image()))
-        .collect();
-    if by_image {
-        pairs
-            .into_par_iter()
+    let (per, parallel, par) = plan(g);
+    let (x_len, y_len) = (per * g.in_image(), per * g.out_image());
+    if parallel {
+        x.par_chunks(x_len)
+            .zip(dy.par_chunks(y_len))
             .fold(
-                || (vec![zero; len], Vec::new()),
-                |(mut dw, mut col), (x_img, dy_img)| {
-                    grad_weight_image(g, x_img, dy_img, &mut dw, &mut col, par);
-                    (dw, col)
+                || (vec![zero; len], Scratch::default()),
+                |(mut dw, mut s), (xu, dyu)| {
+                    grad_weight_unit(g, xu, dyu, &mut dw, &mut s, par);
+                    (dw, s)
                 },
             )
             .map(|(dw, _)| dw)
@@ -415,9 +566,9 @@ pub(crate) fn conv_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) ->
             })
             .unwrap_or_else(|| vec![zero; len])
     } else {
-        let (mut dw, mut col) = (vec![zero; len], Vec::new());
-        for (x_img, dy_img) in pairs {
-            grad_weight_image(g, x_img, dy_img, &mut dw, &mut col, par);
+        let (mut dw, mut s) = (vec![zero; len], Scratch::default());
+        for (xu, dyu) in x.chunks(x_len).zip(dy.chunks(y_len)) {
+            grad_weight_unit(g, xu, dyu, &mut dw, &mut s, par);
         }
         dw
     }

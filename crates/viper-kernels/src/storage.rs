@@ -30,17 +30,3 @@ pub(crate) fn float_dtype(a: &CpuStorage, b: &CpuStorage, op: &str) -> Result<DT
         }
     }
 }
-
-/// How to split work between rayon and the GEMM: with at least as many images as threads each
-/// thread takes whole images (single-threaded GEMM, no synchronisation); otherwise images run one
-/// after another and the GEMM itself is parallel.
-pub(crate) fn gemm_parallelism(batch: usize) -> (bool, gemm::Parallelism) {
-    let threads = rayon::current_num_threads();
-    if threads > 1 && batch >= threads {
-        (true, gemm::Parallelism::None)
-    } else if threads > 1 {
-        (false, gemm::Parallelism::Rayon(threads))
-    } else {
-        (false, gemm::Parallelism::None)
-    }
-}

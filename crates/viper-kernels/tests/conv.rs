@@ -177,3 +177,32 @@ fn shape_errors_are_reported_not_panics() -> Result<()> {
     assert!(conv2d(&x3, &w, None, ConvParams::SAME_3X3).is_err());
     Ok(())
 }
+
+#[test]
+fn thread_count_does_not_change_results() -> Result<()> {
+    // 1 thread, and 3 threads for a batch of 4 (uneven split, grouped small images)
+    let case = (4, 5, 6, 9, 7, 3, 1, 1);
+    let (x, w, b) = inputs(500, &case, DType::F64)?;
+    let run = |threads: usize| -> Result<Vec<Tensor>> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
+        pool.install(|| {
+            let y = conv2d(&x, &w, Some(&b), params(&case))?;
+            let g = y.sqr()?.sum_all()?.backward()?;
+            Ok(vec![
+                y,
+                g.get(&x).expect("gx").clone(),
+                g.get(&w).expect("gw").clone(),
+            ])
+        })
+    };
+    let reference = run(2)?;
+    for threads in [1, 3] {
+        for (a, e) in run(threads)?.iter().zip(&reference) {
+            assert!(rel_err(a, e)? < 1e-12, "{threads} threads");
+        }
+    }
+    Ok(())
+}
