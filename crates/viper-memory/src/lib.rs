@@ -25,6 +25,28 @@
 //! All randomness comes from the generator the caller passes in, and every memory is plain
 //! data under serde: a checkpoint of (memory, caller's generator) restores to a state that
 //! continues exactly as the uninterrupted run.
+//!
+//! ```
+//! use rand::SeedableRng;
+//! use rand_chacha::ChaCha8Rng;
+//! use viper_memory::{Cuts, MultiStageBank, MultiStageConfig, ReplayMemory, TupleSpec};
+//!
+//! // items are (environment, Nordland frame number); relevance 1/(|Δ|+1)
+//! let relevance = |a: &(usize, i64), b: &(usize, i64)| 1.0 / ((a.1 - b.1).abs() as f32 + 1.0);
+//! let mut rng = ChaCha8Rng::seed_from_u64(0);
+//! let mut bank = MultiStageBank::new(MultiStageConfig::default())?;
+//! bank.begin_environment(&mut rng);
+//! for start in (0..64).step_by(8) {
+//!     bank.insert_batch((start..start + 8).map(|p| (0, p)).collect(), &relevance, &mut rng);
+//! }
+//! // VIPeR's step: 4 anchors × 1 positive × 5 negatives; Nordland's cuts |Δ| ≤ 4 / ≥ 5
+//! let spec = TupleSpec { negatives: 5, ..TupleSpec::default() };
+//! let tuples = bank.sample(&spec, &Cuts { pos: 1.0 / 5.5, neg: 1.0 / 5.5 }, &mut rng)?;
+//! assert_eq!(tuples.items().len(), 4 + 4 + 20);
+//! let anchor = tuples.item(tuples.anchors[0]);
+//! assert!(tuples.negatives_of(0).iter().all(|&n| (tuples.item(n).1 - anchor.1).abs() >= 5));
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 #![warn(missing_docs)]
 
 mod any;

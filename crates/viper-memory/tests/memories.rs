@@ -313,11 +313,14 @@ proptest! {
         ops in ops(),
         sizes in (1usize..6, 0usize..5, 0usize..4),
         omega in 0.0f64..=1.0,
+        textbook in any::<bool>(),
         seed in any::<u64>(),
     ) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let (sensory, working, long_term) = sizes;
-        let config = MultiStageConfig { sensory, working, long_term, omega, ..MultiStageConfig::default() };
+        let reservoir_count =
+            if textbook { ReservoirCount::OfferedToWorking } else { ReservoirCount::SeenInEnvironment };
+        let config = MultiStageConfig { sensory, working, long_term, omega, reservoir_count };
         let mut bank = MultiStageBank::new(config).unwrap();
         let mut queue = NaiveQueue::new(NaiveQueueConfig { capacity: sensory + working });
         let mut env = 0;

@@ -262,3 +262,26 @@ fn balanced_pairs_take_what_the_frames_allow() {
         memory
     );
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig { cases: 32, ..Default::default() })]
+
+    /// With enough frames per environment, the memory is full after the first environment
+    /// and every environment holds ⌊K/(t+1)⌋ or that + 1 pairs: the old environments share
+    /// K − q pairs within one of each other, and K − (t+1)·q ≤ t. A greedy disjoint
+    /// matching on 4K + 8 frames in a line (positives |Δ| ≤ 2) has at least K + 2 pairs.
+    #[test]
+    fn pair_memory_stays_full_and_balanced(capacity in 1usize..64, environments in 1usize..7, seed in 0u64..1000) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut memory = BalancedPairMemory::new(BalancedPairConfig { capacity });
+        for env in 0..environments {
+            let quota = capacity / (env + 1);
+            let added = memory.add_environment(env, &route(env, 4 * capacity as i64 + 8), &close, &mut rng);
+            proptest::prop_assert_eq!(added, quota);
+            proptest::prop_assert_eq!(memory.len(), capacity);
+            let counts: Vec<usize> = memory.counts_per_environment().into_iter().map(|(_, n)| n).collect();
+            let (min, max) = (*counts.iter().min().unwrap(), *counts.iter().max().unwrap());
+            proptest::prop_assert!(max - min <= 1 || quota == 0, "{:?}", counts);
+        }
+    }
+}

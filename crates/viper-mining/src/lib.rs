@@ -26,6 +26,23 @@
 //! them in one serialisable type chosen by a [`MinerConfig`]).
 //!
 //! This crate has no tensor dependency: it works on `f32` slices.
+//!
+//! ```
+//! use viper_mining::{AdaptiveConfig, AdaptiveMiner, Miner, Similarities};
+//!
+//! let mut miner = AdaptiveMiner::new(AdaptiveConfig::default());
+//! // 2 anchors, 1 positive and 3 negatives each (row-major)
+//! let sims = Similarities::new(2, 1, 3, &[0.9, 0.8], &[0.1, 0.7, 0.3, 0.6, 0.2, 0.4])?;
+//! let chosen = miner.select(&sims);
+//! assert_eq!(chosen.negative, vec![1, 0]); // rank 0: each anchor's most similar negative
+//! let losses: Vec<f32> = chosen
+//!     .chosen_similarities(&sims)
+//!     .iter()
+//!     .map(|(ap, an)| (an - ap + 1.0).max(0.0))
+//!     .collect();
+//! miner.observe(&losses); // the first step only records the loss
+//! # Ok::<(), viper_mining::ShapeError>(())
+//! ```
 #![warn(missing_docs)]
 
 mod adaptive;
