@@ -9,6 +9,8 @@ use serde::{Deserialize, Serialize};
 use crate::{RelevanceFn, ReplayMemory, SlotStore};
 
 /// What `num` counts in the working memory's admission probability `p = l_wk / num`.
+/// Either count runs over the whole environment, across its epochs (TartanAir streams an
+/// environment several times), and restarts at [`begin_environment`](ReplayMemory::begin_environment).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ReservoirCount {
