@@ -90,7 +90,7 @@ impl SynthConfig {
                 seed,
                 robotcar: RobotCarConfig {
                     image_size: [48, 64],
-                    lap_frames: 40,
+                    lap_frames: 64,
                     repeat_fraction: 0.5,
                     lap_edges: 4,
                     camera_hz: 16.0,

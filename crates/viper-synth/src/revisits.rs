@@ -6,10 +6,12 @@
 //! * Nordland: the rule is purely temporal (|Δn| ≤ 2), so the check reports frame
 //!   synchronisation (every frame number shows the same place, within 1 m, in all four seasons)
 //!   and geometric revisits within a split (frames > 2 apart yet < 10 m apart: none on a line).
-//! * TartanAir: an overlap proxy = the fraction of the query's pixels (non-sky, on a 24 × 32
-//!   grid) whose 3-D point is in the database frame's view and not occluded (depth test 3 % +
-//!   5 cm), i.e. the A_x term of sIoU; positive if > 0.5; temporal neighbours are frames of the
-//!   same trajectory less than 20 frames apart.
+//! * TartanAir: an sIoU proxy on a 24 × 32 depth render: A_x = the fraction of the query's
+//!   pixels whose 3-D point is in the database frame's view and not occluded (depth test 3 % +
+//!   5 cm), A_1 = the fraction of a 12 × 16 grid over the database image those points cover,
+//!   sIoU = A_x / (1 + A_x/A_1 − A_x) as AirLoop; positive if > 0.5; temporal neighbours are
+//!   frames of the same trajectory less than 20 frames apart. (The loaders' exact sIoU, with
+//!   AirLoop's sampling quirks, is computed by the `selfcheck` example.)
 
 use rayon::prelude::*;
 
@@ -89,18 +91,41 @@ pub fn nordland(cfg: &NordlandConfig, seed: u64) -> Vec<(String, f64)> {
     out
 }
 
-/// Overlap proxy of frame `q` in frame `d` (see the module docs).
+/// sIoU proxy of frame `q` in frame `d` (see the module docs).
 pub fn overlap(k: &Intrinsics, q: &Pose, q_depth: &[f32], d: &Pose, d_depth: &[f32]) -> f64 {
     let (fq, rq) = (q.forward(), q.right());
     let (fd, rd) = (d.forward(), d.right());
     let (mut valid, mut total) = (0usize, 0usize);
+    let mut covered = [false; 192];
     for r in 0..k.height {
         for c in 0..k.width {
             let z = q_depth[r * k.width + c] as f64;
+            total += 1;
             if z >= SKY_DEPTH as f64 {
+                // A point at infinity: seen if the same direction is sky in `d` too.
+                let (xn, yn) = (
+                    (c as f64 - k.cx as f64) / k.fx as f64,
+                    (r as f64 - k.cy as f64) / k.fy as f64,
+                );
+                let dir = [fq[0] + xn * rq[0], fq[1] + xn * rq[1]];
+                let zd = dir[0] * fd[0] + dir[1] * fd[1];
+                if zd > 1e-6 {
+                    let u = (k.cx as f64 + k.fx as f64 * (dir[0] * rd[0] + dir[1] * rd[1]) / zd)
+                        .round();
+                    let v = (k.cy as f64 + k.fy as f64 * yn / zd).round();
+                    if u >= 0.0
+                        && v >= 0.0
+                        && u < k.width as f64
+                        && v < k.height as f64
+                        && d_depth[v as usize * k.width + u as usize] >= SKY_DEPTH
+                    {
+                        valid += 1;
+                        covered[(v as usize * 12 / k.height) * 16 + u as usize * 16 / k.width] =
+                            true;
+                    }
+                }
                 continue;
             }
-            total += 1;
             let x = z * (c as f64 - k.cx as f64) / k.fx as f64;
             let y = z * (r as f64 - k.cy as f64) / k.fy as f64;
             let (n, e, up) = (
@@ -122,14 +147,17 @@ pub fn overlap(k: &Intrinsics, q: &Pose, q_depth: &[f32], d: &Pose, d_depth: &[f
             let seen = d_depth[vi as usize * k.width + ui as usize] as f64;
             if zd <= seen * 1.03 + 0.05 {
                 valid += 1;
+                let (gx, gy) = (ui as usize * 16 / k.width, vi as usize * 12 / k.height);
+                covered[gy * 16 + gx] = true;
             }
         }
     }
-    if total == 0 {
-        0.0
-    } else {
-        valid as f64 / total as f64
+    if total == 0 || valid == 0 {
+        return 0.0;
     }
+    let a_x = valid as f64 / total as f64;
+    let a_1 = covered.iter().filter(|c| **c).count() as f64 / 192.0;
+    a_x / (1.0 + a_x / a_1 - a_x)
 }
 
 /// Low-resolution depth maps of `poses` (for the overlap proxy).

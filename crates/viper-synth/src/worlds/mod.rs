@@ -407,20 +407,17 @@ pub fn city_loop(lat: &Lattice, edges: usize, rng: &mut ChaCha8Rng) -> Vec<[f64;
     nodes.iter().map(|&(a, b)| lat.node(a, b)).collect()
 }
 
-/// A random walk over intersections without U-turns, at least `length` metres long. With a
-/// `follow` walk (intersection indices), it starts on that walk and drives two of its street
-/// segments the same way before going its own way: the two trajectories cross and share views.
+/// A random walk over intersections without U-turns, at least `length` metres long, that
+/// starts with the intersections `prefix` (if any; e.g. part of another trajectory's walk, so
+/// that the two trajectories share streets driven the same way).
 pub fn random_walk(
     lat: &Lattice,
     length: f64,
-    follow: Option<&[(usize, usize)]>,
+    prefix: Option<&[(usize, usize)]>,
     rng: &mut ChaCha8Rng,
 ) -> Vec<(usize, usize)> {
-    let mut nodes = match follow {
-        Some(f) if f.len() >= 3 => {
-            let i = rng.random_range(0..f.len() - 2);
-            f[i..i + 3].to_vec()
-        }
+    let mut nodes = match prefix {
+        Some(p) if !p.is_empty() => p.to_vec(),
         _ => vec![(
             rng.random_range(0..lat.nodes[0]),
             rng.random_range(0..lat.nodes[1]),

@@ -78,7 +78,7 @@ pub fn scenes(cfg: &TartanAirConfig, seed: u64) -> Vec<Scene> {
                 ChaCha8Rng::seed_from_u64(seed ^ (0x5441_5254 + wi as u64 * 0x1_0000_0001));
             let lat = lattice::build(&spec, &mut rng);
             let names = trajectory_names(cfg);
-            let mut walks: Vec<Vec<(usize, usize)>> = Vec::new();
+            let mut walks: Vec<(Vec<(usize, usize)>, f64)> = Vec::new();
             let tracks = names
                 .into_iter()
                 .enumerate()
@@ -86,19 +86,27 @@ pub fn scenes(cfg: &TartanAirConfig, seed: u64) -> Vec<Scene> {
                     let hard = difficulty == "Hard";
                     let step = lat.period() * if hard { 0.13 } else { 0.08 };
                     let len = step * cfg.frames as f64;
-                    // The last Hard trajectory follows the last Easy one for a while (both are
-                    // test trajectories: revisits in the test set); the others follow their
-                    // predecessor with probability 0.7.
-                    let follow = if hard && ti + 1 == cfg.easy + cfg.hard && cfg.easy > 0 {
-                        walks.get(cfg.easy - 1)
+                    // The last Hard trajectory drives the last Easy one's route from the same
+                    // start (both are test trajectories: revisits across the test set); the
+                    // others share two street segments with their predecessor w.p. 0.7.
+                    let test_pair = hard && ti + 1 == cfg.easy + cfg.hard && cfg.easy > 0;
+                    let prefix: Option<Vec<(usize, usize)>> = if test_pair {
+                        walks.get(cfg.easy - 1).map(|w| w.0.clone())
                     } else if ti > 0 && rng.random::<f64>() < 0.7 {
-                        walks.last()
+                        walks.last().filter(|w| w.0.len() >= 3).map(|w| {
+                            let i = rng.random_range(0..w.0.len() - 2);
+                            w.0[i..i + 3].to_vec()
+                        })
                     } else {
                         None
                     };
-                    let walk = random_walk(&lat, len, follow.map(|w| w.as_slice()), &mut rng);
+                    let walk = random_walk(&lat, len, prefix.as_deref(), &mut rng);
+                    let start = match (test_pair, walks.get(cfg.easy.saturating_sub(1))) {
+                        (true, Some(w)) => w.1,
+                        _ => rng.random_range(0.0..0.5) * lat.period(),
+                    };
                     let nodes: Vec<[f64; 2]> = walk.iter().map(|&(a, b)| lat.node(a, b)).collect();
-                    walks.push(walk);
+                    walks.push((walk, start));
                     let path = Trajectory::rounded(&nodes, 0.8 * lat.street_half(), false);
                     let lateral = rng.random_range(-0.3..0.3) * lat.street_half();
                     let (sway, bob) = if hard {
@@ -107,7 +115,6 @@ pub fn scenes(cfg: &TartanAirConfig, seed: u64) -> Vec<Scene> {
                         (5f64.to_radians(), 0.0)
                     };
                     let (ph1, ph2) = (rng.random_range(0.0..6.3), rng.random_range(0.0..6.3));
-                    let start = rng.random_range(0.0..0.5) * lat.period();
                     let poses = (0..cfg.frames)
                         .map(|i| {
                             let s = start + i as f64 * step;
