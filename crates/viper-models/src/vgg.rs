@@ -5,9 +5,8 @@
 //! indices (convs at 0, 2, 5, 7, 10, …, 34), so an ImageNet checkpoint loads unchanged.
 
 use crate::ops;
-use crate::store::{pytorch_bias, pytorch_default};
 use candle_core::{Result, Tensor};
-use candle_nn::VarBuilder;
+use candle_nn::{Init, VarBuilder};
 
 /// Convs per block of VGG-19.
 const CONVS_PER_BLOCK: [usize; 5] = [2, 2, 4, 4, 4];
@@ -52,16 +51,18 @@ impl Vgg19Features {
             let c_out = channels[block];
             for _ in 0..n {
                 let shape = [c_out, c_in, 3, 3];
-                let weight = vb.get_with_hints(
-                    shape.to_vec(),
-                    &format!("features.{idx}.weight"),
-                    pytorch_default(&shape),
-                )?;
-                let bias = vb.get_with_hints(
-                    c_out,
-                    &format!("features.{idx}.bias"),
-                    pytorch_bias(c_in * 9),
-                )?;
+                // torchvision's VGG init (`_initialize_weights`): kaiming_normal(fan_out, relu)
+                // weights, zero bias. PyTorch's generic conv default (U(±1/√fan_in)) shrinks
+                // the signal ~√6× per layer, so after 16 layers every image looks alike.
+                let std = (2.0 / (c_out * 9) as f64).sqrt();
+                let init = Init::Randn {
+                    mean: 0.0,
+                    stdev: std,
+                };
+                let weight =
+                    vb.get_with_hints(shape.to_vec(), &format!("features.{idx}.weight"), init)?;
+                let bias =
+                    vb.get_with_hints(c_out, &format!("features.{idx}.bias"), Init::Const(0.0))?;
                 layers.push(Layer::ConvRelu { weight, bias });
                 c_in = c_out;
                 idx += 2;

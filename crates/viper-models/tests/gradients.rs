@@ -92,6 +92,18 @@ fn full_model_gradients_match_finite_differences() {
     for agg in TRAINABLE_AGGREGATORS {
         let m = Model::new(&p, agg, 3, DType::F64, &Device::Cpu).unwrap();
         let x = rand_tensor(&[2, 3, 32, 32], 11, DType::F64);
+        // The VGG init has zero biases: a conv over dead (all-zero) inputs is then exactly 0
+        // before its ReLU, a kink where no finite difference agrees with any gradient.
+        // Random biases keep every pre-activation off the kink.
+        for (i, (name, v)) in m.trainable_vars().into_iter().enumerate() {
+            if name.starts_with("features.") && name.ends_with(".bias") {
+                v.set(
+                    &((rand_tensor(v.dims(), 100 + i as u64, DType::F64) - 0.5).unwrap() * 0.2)
+                        .unwrap(),
+                )
+                .unwrap();
+            }
+        }
         if agg == AggregatorKind::NetVladClassic {
             m.fit_from_features(&m.sample_local_features(&x, 4, 1).unwrap(), 2)
                 .unwrap();

@@ -105,26 +105,25 @@ fn same_seed_same_model_other_seed_other_model() {
 }
 
 #[test]
-fn pytorch_default_init_bounds() {
-    // conv1_1 of quick: fan_in = 3·3·3 = 27 → U(±1/√27 = ±0.19245)
-    let p = ModelProfile::load("quick").unwrap();
+fn init_follows_torchvision_vgg_and_pytorch_linear() {
+    let p = ModelProfile::load("cpu").unwrap();
     let m = Model::new(&p, AggregatorKind::Gem, 1, DType::F32, &Device::Cpu).unwrap();
-    let w: Vec<f32> = m
-        .named_tensors()
-        .into_iter()
-        .find(|(n, _)| n == "features.0.weight")
-        .unwrap()
-        .1
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let bound = 1.0 / 27f32.sqrt();
-    assert!(w.iter().all(|v| v.abs() <= bound));
+    let named: HashMap<String, Tensor> = m.named_tensors().into_iter().collect();
+    let values = |n: &str| named[n].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    // conv4_1 (features.19) of cpu: 32 → 64, N(0, √(2/fan_out)), fan_out = 64·9 = 576 → sd 0.058926
+    let w = values("features.19.weight");
+    let n = w.len() as f32;
+    let mean = w.iter().sum::<f32>() / n;
+    let sd = (w.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / n).sqrt();
+    // 18432 samples: the sample sd is within ~1 % of 0.058926
     assert!(
-        w.iter().any(|v| v.abs() > 0.8 * bound),
-        "values should fill the range"
+        (sd - 0.058926).abs() < 0.002 && mean.abs() < 0.002,
+        "sd {sd}, mean {mean}"
     );
+    assert!(values("features.19.bias").iter().all(|&b| b == 0.0));
+    // mlp.0 of cpu: Linear(64 → 256), PyTorch default U(±1/√64 = ±0.125)
+    let w = values("aggregator.mlp.0.weight");
+    assert!(w.iter().all(|v| v.abs() <= 0.125) && w.iter().any(|v| v.abs() > 0.12));
 }
 
 #[test]
