@@ -19,6 +19,12 @@ enum Command {
     Metrics(cli::metrics::MetricsArgs),
     /// Inspect a dataset tree (info) and export relevance matrices (relevance).
     Dataset(cli::dataset::DatasetArgs),
+    /// List a model's tensors (names) or write an initialised model (init).
+    Model(cli::model::ModelArgs),
+    /// Global descriptors (N×d .npy) of every image in a folder.
+    Describe(cli::describe::DescribeArgs),
+    /// Top-K cosine neighbours of query descriptors in a database, as JSON lines.
+    Query(cli::describe::QueryArgs),
     /// Render the procedural benchmark worlds in the RobotCar, Nordland and TartanAir layouts.
     Synth(cli::synth::SynthArgs),
 }
@@ -28,6 +34,9 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Metrics(args) => cli::metrics::run(args),
         Command::Dataset(args) => cli::dataset::run(args),
+        Command::Model(args) => cli::model::run(args),
+        Command::Describe(args) => cli::describe::run(args),
+        Command::Query(args) => cli::describe::run_query(args),
         Command::Synth(args) => cli::synth::run(args),
     };
     match result {

@@ -1,5 +1,7 @@
 //! One module per subcommand group; each exposes an `Args` type and `run(args)`.
 
 pub mod dataset;
+pub mod describe;
 pub mod metrics;
+pub mod model;
 pub mod synth;
