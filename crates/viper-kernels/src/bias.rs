@@ -96,7 +96,7 @@ impl CustomOp2 for BiasActOp {
 }
 
 /// `dx = dy · [y > 0]` from `(y, dy)`.
-struct ReluMaskOp;
+pub(crate) struct ReluMaskOp;
 
 impl CustomOp2 for ReluMaskOp {
     fn name(&self) -> &'static str {
@@ -136,7 +136,7 @@ impl CustomOp2 for ReluMaskOp {
 }
 
 /// `db[c] = Σ_{n, spatial} dx[n, c, ...]`, accumulated in f64.
-struct ChannelSumOp;
+pub(crate) struct ChannelSumOp;
 
 impl CustomOp1 for ChannelSumOp {
     fn name(&self) -> &'static str {

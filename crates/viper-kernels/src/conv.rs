@@ -2,9 +2,12 @@
 //! im2col + GEMM ([`crate::conv_kernels`]). The backward of the forward op calls the two
 //! gradient ops, so a training step never touches candle's `conv_transpose2d`.
 
+use crate::bias::{ChannelSumOp, ReluMaskOp};
 use crate::conv_kernels::{conv_forward, conv_grad_input, conv_grad_weight, ConvGeom};
 use crate::storage::contiguous_slice;
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{
+    CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
+};
 
 /// Stride and zero padding of a convolution (same on both axes; dilation 1, one group).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -63,7 +66,7 @@ impl CustomOp2 for Conv2dOp {
             let x = contiguous_slice::<T>(s1, l1, "conv2d input")?;
             let w = contiguous_slice::<T>(s2, l2, "conv2d kernel")?;
             (
-                conv_forward(&g, x, w),
+                conv_forward(&g, x, w, None),
                 Shape::from((g.batch, g.c_out, g.ho, g.wo)),
             )
         })
@@ -171,5 +174,72 @@ impl CustomOp2 for ConvGradWeightOp {
             let dy = contiguous_slice::<T>(s2, l2, "conv2d output gradient")?;
             (conv_grad_weight(&g, x, dy), Shape::from(self.w_dims))
         })
+    }
+}
+
+/// `y = relu(conv2d(x, w) + b)` in one pass over the output (the bias and ReLU are applied to
+/// each GEMM tile while it is in cache). The backward masks `dy` with `y > 0` once and feeds
+/// the result to the bias sum and both convolution gradients.
+pub(crate) struct Conv2dBiasReluOp(pub ConvParams);
+
+impl CustomOp3 for Conv2dBiasReluOp {
+    fn name(&self) -> &'static str {
+        "viper-conv2d-bias-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = ConvGeom::new(l1.dims(), l2.dims(), self.0.stride, self.0.padding)?;
+        if l3.shape().elem_count() != g.c_out {
+            candle_core::bail!(
+                "conv2d: bias has shape {:?}, expected {} values",
+                l3.dims(),
+                g.c_out
+            )
+        }
+        crate::storage::float_dtype(s2, s3, self.name())?;
+        by_float_dtype!(s1, s2, self.name(), |T| {
+            let x = contiguous_slice::<T>(s1, l1, "conv2d input")?;
+            let w = contiguous_slice::<T>(s2, l2, "conv2d kernel")?;
+            let b = contiguous_slice::<T>(s3, l3, "conv2d bias")?;
+            (
+                conv_forward(&g, x, w, Some(b)),
+                Shape::from((g.batch, g.c_out, g.ho, g.wo)),
+            )
+        })
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dz = y.apply_op2_no_bwd(&dy.contiguous()?, &ReluMaskOp)?;
+        let db = dz.apply_op1_no_bwd(&ChannelSumOp)?.reshape(b.shape())?;
+        let dx = dz.apply_op2_no_bwd(
+            w,
+            &ConvGradInputOp {
+                params: self.0,
+                x_dims: x.dims4()?,
+            },
+        )?;
+        let dw = x.apply_op2_no_bwd(
+            &dz,
+            &ConvGradWeightOp {
+                params: self.0,
+                w_dims: w.dims4()?,
+            },
+        )?;
+        Ok((Some(dx), Some(dw), Some(db)))
     }
 }

@@ -297,6 +297,7 @@ fn forward_unit<T: WithDType>(
     g: &ConvGeom,
     x: &[T],
     wt: &[T],
+    bias_relu: Option<&[T]>,
     y: &mut [T],
     s: &mut Scratch<T>,
     par: gemm::Parallelism,
@@ -329,6 +330,12 @@ fn forward_unit<T: WithDType>(
                     par,
                 )
             }
+            if let Some(b) = bias_relu {
+                // while the tile is still in cache
+                for (co, &bc) in b.iter().enumerate() {
+                    add_relu(&mut y[co * hw + r0 * g.wo..co * hw + r1 * g.wo], bc);
+                }
+            }
         }
         return;
     }
@@ -355,8 +362,21 @@ fn forward_unit<T: WithDType>(
     for j in 0..imgs {
         for co in 0..g.c_out {
             let a = j * g.out_image() + co * hw;
-            y[a..a + hw].copy_from_slice(&s.tmp[co * nt + j * hw..co * nt + (j + 1) * hw]);
+            let dst = &mut y[a..a + hw];
+            dst.copy_from_slice(&s.tmp[co * nt + j * hw..co * nt + (j + 1) * hw]);
+            if let Some(b) = bias_relu {
+                add_relu(dst, b[co]);
+            }
         }
+    }
+}
+
+/// `v = max(v + b, 0)` in place.
+fn add_relu<T: WithDType>(v: &mut [T], b: T) {
+    let zero = T::from_f64(0.0);
+    for x in v {
+        let t = *x + b;
+        *x = if t > zero { t } else { zero };
     }
 }
 
@@ -494,8 +514,13 @@ fn grad_weight_unit<T: WithDType>(
     }
 }
 
-/// Forward convolution of a whole batch.
-pub(crate) fn conv_forward<T: WithDType>(g: &ConvGeom, x: &[T], wt: &[T]) -> Vec<T> {
+/// Forward convolution of a whole batch; with `bias_relu` the result is `relu(conv + b)`.
+pub(crate) fn conv_forward<T: WithDType>(
+    g: &ConvGeom,
+    x: &[T],
+    wt: &[T],
+    bias_relu: Option<&[T]>,
+) -> Vec<T> {
     let mut y = vec![T::from_f64(0.0); g.batch * g.out_image()];
     if g.out_image() == 0 || g.in_image() == 0 {
         return y;
@@ -506,12 +531,12 @@ pub(crate) fn conv_forward<T: WithDType>(g: &ConvGeom, x: &[T], wt: &[T]) -> Vec
         y.par_chunks_mut(y_len)
             .zip(x.par_chunks(x_len))
             .for_each_init(Scratch::default, |s, (yu, xu)| {
-                forward_unit(g, xu, wt, yu, s, par)
+                forward_unit(g, xu, wt, bias_relu, yu, s, par)
             });
     } else {
         let mut s = Scratch::default();
         for (yu, xu) in y.chunks_mut(y_len).zip(x.chunks(x_len)) {
-            forward_unit(g, xu, wt, yu, &mut s, par);
+            forward_unit(g, xu, wt, bias_relu, yu, &mut s, par);
         }
     }
     y

@@ -48,9 +48,17 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, params: ConvParams)
     }
 }
 
-/// `relu(conv2d(x, w) + b)`: the VGG layer.
+/// `relu(conv2d(x, w) + b)`: the VGG layer, fused into one custom op on the CPU (bias and
+/// ReLU applied to each GEMM tile; one ReLU-mask pass in the backward).
 pub fn conv2d_bias_relu(x: &Tensor, w: &Tensor, b: &Tensor, params: ConvParams) -> Result<Tensor> {
-    bias_relu(&conv2d(x, w, None, params)?, b)
+    let same = |t: &Tensor| t.dtype() == x.dtype() && t.device().same_device(x.device());
+    if uses_custom_kernels(x) && same(w) && same(b) {
+        let op = conv::Conv2dBiasReluOp(params);
+        x.contiguous()?
+            .apply_op3(&w.contiguous()?, &b.contiguous()?, op)
+    } else {
+        bias_relu(&conv2d(x, w, None, params)?, b)
+    }
 }
 
 /// `max(x + b, 0)` with `b` broadcast along axis 1 (`x` is `[N, C, ...]`, `b` has `C` values).

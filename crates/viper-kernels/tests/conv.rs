@@ -206,3 +206,28 @@ fn thread_count_does_not_change_results() -> Result<()> {
     }
     Ok(())
 }
+
+#[test]
+fn fused_conv_bias_relu_matches_candle_with_gradients() -> Result<()> {
+    for dtype in [DType::F32, DType::F64] {
+        for (seed, case) in CASES.iter().enumerate() {
+            let (h, w, k, s, p) = (case.3, case.4, case.5, case.6, case.7);
+            if (h + 2 * p - k) % s != 0 || (w + 2 * p - k) % s != 0 {
+                continue; // candle's backward shape bug, see compare_grads
+            }
+            let (x, w, b) = inputs(600 + seed as u64, case, dtype)?;
+            let ours = viper_kernels::conv2d_bias_relu(&x, &w, &b, params(case))?;
+            let refr = reference::bias_relu(&reference::conv2d(&x, &w, None, params(case))?, &b)?;
+            let tol = if dtype == DType::F32 { 1e-4 } else { 1e-10 };
+            assert!(rel_err(&ours, &refr)? < tol, "{case:?} forward");
+            let r = uniform(&mut rng(700 + seed as u64), ours.dims(), dtype)?;
+            let g1 = (ours * &r)?.sum_all()?.backward()?;
+            let g2 = (refr * &r)?.sum_all()?.backward()?;
+            for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
+                let err = rel_err(g1.get(v).expect("grad"), g2.get(v).expect("grad"))?;
+                assert!(err < tol, "{case:?} {dtype:?}: d{name} rel err {err:e}");
+            }
+        }
+    }
+    Ok(())
+}
