@@ -39,6 +39,9 @@ struct AnchorCounters {
 
 impl ImportanceAnchor {
     pub(crate) fn begin(&mut self, env: usize, vars: &NamedVars) -> Result<()> {
+        if let Some(current) = self.env {
+            bail!("begin_environment({env}) while environment {current} is still in progress (call end_environment first; after load_state, just continue with the next step)");
+        }
         if vars.is_empty() {
             bail!("begin_environment({env}) got no trainable parameters");
         }
@@ -87,7 +90,7 @@ impl ImportanceAnchor {
                 Some(i) => (scaled + i)?,
                 None => scaled,
             };
-            *omega = (summed / total)?;
+            *omega = (summed / total)?.detach();
         }
         if let Some(name) = imp.keys().find(|n| !self.omega_current.contains_key(*n)) {
             bail!("parameter {name:?} was not present at begin_environment");
@@ -102,7 +105,7 @@ impl ImportanceAnchor {
         if omega.keys().ne(self.omega_current.keys()) {
             bail!("importance does not cover the same parameters as θ*");
         }
-        self.omega_current = omega;
+        self.omega_current = omega.into_iter().map(|(k, v)| (k, v.detach())).collect();
         Ok(())
     }
 

@@ -152,6 +152,9 @@ impl Regularizer for Distillation {
     }
 
     fn begin_environment(&mut self, env: usize, _vars: &NamedVars) -> Result<()> {
+        if let Some(current) = self.env {
+            return Err(anyhow!("begin_environment({env}) while environment {current} is still in progress (call end_environment first; after load_state, just continue with the next step)"));
+        }
         self.env = Some(env);
         Ok(())
     }

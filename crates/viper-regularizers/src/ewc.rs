@@ -81,7 +81,8 @@ impl Regularizer for Ewc {
         let mut imp = BTreeMap::new();
         for (name, var) in vars {
             if let Some(g) = grads.get(var.as_tensor()) {
-                imp.insert(name.clone(), g.sqr()?);
+                // Detached: candle's gradients carry a graph that Ω must not keep alive.
+                imp.insert(name.clone(), g.detach().sqr()?);
             }
         }
         self.anchor.accumulate(imp, count)

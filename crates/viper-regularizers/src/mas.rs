@@ -106,6 +106,9 @@ impl Regularizer for OutputSensitivity {
         let mut imp = BTreeMap::new();
         for (name, var) in ctx.vars {
             if let Some(g) = grads.get(var.as_tensor()) {
+                // candle's gradients carry their own graph: detach, or Ω would chain every
+                // step's graph and keep it alive.
+                let g = g.detach();
                 let i = match self.mode {
                     ImportanceMode::Abs => g.abs()?,
                     ImportanceMode::Squared => g.sqr()?,

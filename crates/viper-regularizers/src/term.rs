@@ -86,7 +86,9 @@ pub trait Regularizer: Send {
     /// Everything needed to continue the run identically after a restart.
     fn export_state(&self) -> Result<TermState>;
 
-    /// Restore a state produced by [`Regularizer::export_state`] (tensors already on `device`).
+    /// Restore a state produced by [`Regularizer::export_state`], placing tensors on `device`.
+    /// A state saved mid-environment continues with the next step: do not call
+    /// [`Regularizer::begin_environment`] again (it is an error while an environment is open).
     fn import_state(&mut self, state: TermState, device: &Device) -> Result<()>;
 }
 

@@ -120,6 +120,10 @@ fn resumed_run_continues_bit_identically() {
     let dir = tempfile::tempdir().unwrap();
     save_state(&reg, dir.path()).unwrap();
     let saved_weights = toy.weights();
+    // No stored tensor may hold an autograd graph (it would keep every step's graph alive).
+    for (k, t) in &reg.export_state().unwrap().tensors {
+        assert!(!t.track_op(), "state tensor {k} is part of a graph");
+    }
 
     let continued: Vec<u32> = (5..9).map(|s| toy.step(&mut reg, s)).collect();
     assert!(
@@ -129,6 +133,9 @@ fn resumed_run_continues_bit_identically() {
 
     let mut resumed = Regularization::from_configs(&method()).unwrap();
     load_state(&mut resumed, dir.path(), &Device::Cpu).unwrap();
+    // The environment is still open after a resume: starting it again would reset θ* and Ω.
+    let err = format!("{:#}", resumed.begin_environment(1, &toy.vars).unwrap_err());
+    assert!(err.contains("still in progress"), "{err}");
     toy.set_weights(&saved_weights);
     let replayed: Vec<u32> = (5..9).map(|s| toy.step(&mut resumed, s)).collect();
     assert_eq!(continued, replayed, "losses after resume must be bit-equal");
