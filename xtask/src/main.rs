@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_train;
+
 #[derive(Parser)]
 #[command(name = "xtask", about = "viper-rs project tasks")]
 struct Cli {
@@ -14,6 +16,8 @@ struct Cli {
 enum Task {
     /// Placeholder until the first task lands.
     Hello,
+    /// Time a VGG-19 CPU training step: stock candle vs viper-kernels (issue 7).
+    BenchTrain(bench_train::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -22,5 +26,6 @@ fn main() -> anyhow::Result<()> {
             println!("xtask ready");
             Ok(())
         }
+        Task::BenchTrain(args) => bench_train::run(args),
     }
 }
