@@ -133,8 +133,15 @@ fn r100p_per_query_and_global() {
     ];
     // Per query: q0 relevant 0.9 > t = 0.2 → 1; q1 → 1; q2: relevant 3 at 0.6 < t = 0.7 → 0;
     // q3: relevant 2 at 0.6 > t = 0.1 → 1. Mean 3/4.
-    let v = json(&[&base[..], &["--threshold", "0.5"]].concat());
+    let args = [&base[..], &["--threshold", "0.5"]].concat();
+    let v = json(&args);
     assert!(close(&v["r100p"], 0.75), "{v}");
+    // The documented key order, for tools that read the line without a JSON parser.
+    let line = String::from_utf8(viper(&args).stdout).unwrap();
+    assert!(
+        line.starts_with(r#"{"r100p":0.75,"mode":"per-query","n":4}"#),
+        "{line}"
+    );
     assert_eq!(v["mode"], "per-query");
     assert_eq!(v["n"], 4);
     // Global: θ* = 0.7 (pair (2,1)); relevant pairs above it: (0,1), (1,0) → 2/4.
@@ -198,8 +205,11 @@ fn recall_at_k() {
         "--threshold",
         "0.5",
         "--k",
-        "1,2",
+        "2,1,2",
     ]);
+    // Cut-offs in the order given, duplicates dropped.
+    let keys: Vec<&String> = v["recall"].as_object().unwrap().keys().collect();
+    assert_eq!(keys.len(), 2, "{v}");
     assert!(close(&v["recall"]["1"], 0.75), "{v}");
     assert!(close(&v["recall"]["2"], 1.0), "{v}");
     assert_eq!(v["evaluated_queries"], 4);

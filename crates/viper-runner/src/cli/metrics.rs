@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand, ValueEnum};
-use serde_json::{json, Map, Value};
+use serde::Serialize;
 use viper_metrics::{r100p_global, r100p_per_query, recall_at_k, EvalMatrix, SquareMatrix};
 use viper_runner::npy::{read_matrix, FloatMatrix, Matrix};
 
@@ -159,49 +159,100 @@ macro_rules! with_similarity {
     }};
 }
 
-fn r100p(args: &R100pArgs) -> anyhow::Result<Value> {
+/// `viper metrics r100p` output; a struct so the keys keep this order.
+#[derive(Serialize)]
+struct R100pOutput {
+    r100p: f64,
+    mode: &'static str,
+    n: usize,
+}
+
+fn r100p(args: &R100pArgs) -> anyhow::Result<String> {
     let pairs = args.inputs.load()?;
     let value = with_similarity!(pairs, |sim, rel| match args.mode {
         Mode::PerQuery => r100p_per_query(sim, rel)?,
         Mode::Global => r100p_global(sim, rel)?,
     });
-    Ok(json!({"r100p": value, "mode": args.mode.name(), "n": pairs.n}))
+    let out = R100pOutput {
+        r100p: value,
+        mode: args.mode.name(),
+        n: pairs.n,
+    };
+    Ok(serde_json::to_string(&out)?)
 }
 
-fn recall(args: &RecallArgs) -> anyhow::Result<Value> {
+fn recall(args: &RecallArgs) -> anyhow::Result<String> {
     if args.k.contains(&0) {
         bail!("--k: cut-offs must be at least 1");
     }
+    // One entry per cut-off (duplicates would repeat a JSON key), in the order given.
+    let mut ks = args.k.clone();
+    let mut seen = std::collections::HashSet::new();
+    ks.retain(|k| seen.insert(*k));
     let pairs = args.inputs.load()?;
-    let result = with_similarity!(pairs, |sim, rel| recall_at_k(sim, rel, &args.k)?);
-    let recall: Map<String, Value> = result
-        .ks
-        .iter()
-        .zip(&result.recall)
-        .map(|(k, r)| (k.to_string(), json!(r)))
-        .collect();
-    Ok(json!({
-        "recall": recall,
-        "evaluated_queries": result.evaluated_queries,
-        "n": pairs.n,
-    }))
+    let result = with_similarity!(pairs, |sim, rel| recall_at_k(sim, rel, &ks)?);
+    let out = RecallOutput {
+        recall: CutOffs {
+            ks: &result.ks,
+            recall: &result.recall,
+        },
+        evaluated_queries: result.evaluated_queries,
+        n: pairs.n,
+    };
+    Ok(serde_json::to_string(&out)?)
 }
 
-fn continual(path: &Path) -> anyhow::Result<Value> {
+/// `viper metrics recall` output, keys in this order.
+#[derive(Serialize)]
+struct RecallOutput<'a> {
+    recall: CutOffs<'a>,
+    evaluated_queries: usize,
+    n: usize,
+}
+
+/// `{"1": r1, "5": r5, ..}` in the order the cut-offs were given.
+struct CutOffs<'a> {
+    ks: &'a [usize],
+    recall: &'a [f64],
+}
+
+impl Serialize for CutOffs<'_> {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let mut map = serializer.serialize_map(Some(self.ks.len()))?;
+        for (k, r) in self.ks.iter().zip(self.recall) {
+            map.serialize_entry(&k.to_string(), r)?;
+        }
+        map.end()
+    }
+}
+
+fn continual(path: &Path) -> anyhow::Result<String> {
     let shown = path.display();
     let text = std::fs::read_to_string(path).with_context(|| format!("{shown}: cannot read"))?;
     let matrix: EvalMatrix = serde_json::from_str(&text)
         .with_context(|| format!("{shown}: not a valid evaluation matrix"))?;
     let summary = matrix.summary();
-    let mut out = Map::new();
-    out.insert("ap".into(), json!(summary.ap));
-    out.insert("bwt".into(), json!(summary.bwt));
-    out.insert("fwt".into(), json!(summary.fwt));
-    out.insert("gem_acc".into(), json!(summary.gem_acc));
-    out.insert("gem_bwt".into(), json!(summary.gem_bwt));
-    if matrix.baseline().is_some() {
-        // null when T = 1 (no environment after the first to transfer to).
-        out.insert("gem_fwt".into(), json!(summary.gem_fwt));
-    }
-    Ok(Value::Object(out))
+    let out = ContinualOutput {
+        ap: summary.ap,
+        bwt: summary.bwt,
+        fwt: summary.fwt,
+        gem_acc: summary.gem_acc,
+        gem_bwt: summary.gem_bwt,
+        // Present whenever a baseline is given; null when T = 1 (nothing to transfer to).
+        gem_fwt: matrix.baseline().map(|_| summary.gem_fwt),
+    };
+    Ok(serde_json::to_string(&out)?)
+}
+
+/// `viper metrics continual` output, keys in this order.
+#[derive(Serialize)]
+struct ContinualOutput {
+    ap: f64,
+    bwt: Option<f64>,
+    fwt: Option<f64>,
+    gem_acc: f64,
+    gem_bwt: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    gem_fwt: Option<Option<f64>>,
 }
