@@ -23,6 +23,9 @@ use crate::render::render;
 use crate::worlds::{lattice, random_walk, tartanair_world, TARTANAIR_WORLDS};
 use crate::{EnvStats, Sequence};
 
+/// A planned trajectory: intersections, start offset along them and lateral offset (metres).
+type Walk = (Vec<(usize, usize)>, f64, f64);
+
 /// One trajectory: `Easy|Hard`, `P<nnn>`, and its poses.
 pub struct Track {
     /// `Easy` or `Hard`.
@@ -78,13 +81,18 @@ pub fn scenes(cfg: &TartanAirConfig, seed: u64) -> Vec<Scene> {
                 ChaCha8Rng::seed_from_u64(seed ^ (0x5441_5254 + wi as u64 * 0x1_0000_0001));
             let lat = lattice::build(&spec, &mut rng);
             let names = trajectory_names(cfg);
-            let mut walks: Vec<(Vec<(usize, usize)>, f64)> = Vec::new();
+            let mut walks: Vec<Walk> = Vec::new();
             let tracks = names
                 .into_iter()
                 .enumerate()
                 .map(|(ti, (difficulty, tname))| {
                     let hard = difficulty == "Hard";
-                    let step = lat.period() * if hard { 0.13 } else { 0.08 };
+                    // Metres per frame: a fraction of the block period, at most 1.6 m (Easy) / 2.6 m (Hard).
+                    let step = if hard {
+                        (0.13 * lat.period()).min(2.6)
+                    } else {
+                        (0.08 * lat.period()).min(1.6)
+                    };
                     let len = step * cfg.frames as f64;
                     // The last Hard trajectory drives the last Easy one's route from the same
                     // start (both are test trajectories: revisits across the test set); the
@@ -106,9 +114,12 @@ pub fn scenes(cfg: &TartanAirConfig, seed: u64) -> Vec<Scene> {
                         _ => rng.random_range(0.0..0.5) * lat.period(),
                     };
                     let nodes: Vec<[f64; 2]> = walk.iter().map(|&(a, b)| lat.node(a, b)).collect();
-                    walks.push((walk, start));
+                    let lateral = match (test_pair, walks.get(cfg.easy.saturating_sub(1))) {
+                        (true, Some(w)) => w.2 + rng.random_range(-0.5..0.5),
+                        _ => rng.random_range(-0.3..0.3) * lat.street_half(),
+                    };
+                    walks.push((walk, start, lateral));
                     let path = Trajectory::rounded(&nodes, 0.8 * lat.street_half(), false);
-                    let lateral = rng.random_range(-0.3..0.3) * lat.street_half();
                     let (sway, bob) = if hard {
                         (25f64.to_radians(), 0.3)
                     } else {
