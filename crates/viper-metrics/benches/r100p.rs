@@ -83,17 +83,28 @@ fn read_once_with_mask(sim: &[f32], rel: &[bool], n: usize) -> f32 {
         .sum()
 }
 
-fn median_time(repeats: usize, mut f: impl FnMut()) -> Duration {
-    f(); // warm up (page faults, caches)
-    let mut times: Vec<Duration> = (0..repeats)
-        .map(|_| {
+/// Times each job `repeats` times, interleaved (job 0, 1, .., 0, 1, ..) so background load
+/// hits all of them alike; returns (minimum, median) per job. The minimum is the robust
+/// estimate on a shared machine.
+fn interleaved_times(repeats: usize, jobs: &mut [&mut dyn FnMut()]) -> Vec<(Duration, Duration)> {
+    for job in jobs.iter_mut() {
+        job(); // warm up (page faults, caches)
+    }
+    let mut times = vec![Vec::with_capacity(repeats); jobs.len()];
+    for _ in 0..repeats {
+        for (job, t) in jobs.iter_mut().zip(&mut times) {
             let start = Instant::now();
-            f();
-            start.elapsed()
+            job();
+            t.push(start.elapsed());
+        }
+    }
+    times
+        .into_iter()
+        .map(|mut t| {
+            t.sort();
+            (t[0], t[t.len() / 2])
         })
-        .collect();
-    times.sort();
-    times[repeats / 2]
+        .collect()
 }
 
 fn criterion_groups(c: &mut Criterion, p: &Problem) {
@@ -122,54 +133,48 @@ fn criterion_groups(c: &mut Criterion, p: &Problem) {
 fn summary(p: &Problem) {
     let (sim, rel) = p.views();
     let pairs = (p.n * p.n) as f64;
-    let reps = 7;
-    let base = median_time(reps, || {
-        black_box(read_once(&p.sim, p.n));
-    });
-    let lines: [(&str, Duration); 4] = [
-        (
-            "read_once_with_mask",
-            median_time(reps, || {
-                black_box(read_once_with_mask(&p.sim, &p.relevant, p.n));
-            }),
-        ),
-        (
-            "r100p_per_query",
-            median_time(reps, || {
-                black_box(r100p_per_query(sim, rel).ok());
-            }),
-        ),
-        (
-            "r100p_global",
-            median_time(reps, || {
-                black_box(r100p_global(sim, rel).ok());
-            }),
-        ),
-        (
-            "recall_at_1_5_10",
-            median_time(reps, || {
-                black_box(recall_at_k(sim, rel, &DEFAULT_KS).ok());
-            }),
-        ),
+    let repeats = 11;
+    let names = [
+        "read_once",
+        "read_once_with_mask",
+        "r100p_per_query",
+        "r100p_global",
+        "recall_at_1_5_10",
     ];
+    let times = interleaved_times(
+        repeats,
+        &mut [
+            &mut || {
+                black_box(read_once(&p.sim, p.n));
+            },
+            &mut || {
+                black_box(read_once_with_mask(&p.sim, &p.relevant, p.n));
+            },
+            &mut || {
+                black_box(r100p_per_query(sim, rel).ok());
+            },
+            &mut || {
+                black_box(r100p_global(sim, rel).ok());
+            },
+            &mut || {
+                black_box(recall_at_k(sim, rel, &DEFAULT_KS).ok());
+            },
+        ],
+    );
     println!(
-        "\nsummary: N = {}, {} rayon threads, median of {reps}",
+        "\nsummary: N = {}, {} rayon threads, {repeats} interleaved runs (min / median)",
         p.n,
         rayon::current_num_threads()
     );
-    println!(
-        "  {:<20} {:>9.1} ms  {:>8.3} Gpairs/s  (baseline)",
-        "read_once",
-        base.as_secs_f64() * 1e3,
-        pairs / base.as_secs_f64() / 1e9
-    );
-    for (name, t) in lines {
+    let base = times[0].0.as_secs_f64();
+    for (name, (min, median)) in names.iter().zip(&times) {
         println!(
-            "  {:<20} {:>9.1} ms  {:>8.3} Gpairs/s  {:>5.2}× read_once",
+            "  {:<20} {:>7.1} / {:>7.1} ms  {:>6.3} Gpairs/s  {:>5.2}× read_once (min)",
             name,
-            t.as_secs_f64() * 1e3,
-            pairs / t.as_secs_f64() / 1e9,
-            t.as_secs_f64() / base.as_secs_f64()
+            min.as_secs_f64() * 1e3,
+            median.as_secs_f64() * 1e3,
+            pairs / min.as_secs_f64() / 1e9,
+            min.as_secs_f64() / base
         );
     }
 }

@@ -85,7 +85,8 @@ fn leading_relevant<S: Score>(sim: &[S], rel: &[bool], q: usize) -> (usize, usiz
 /// Global-sweep recall at 100 % precision: one similarity threshold for all pairs.
 ///
 /// The candidates are all ordered pairs `(q, j)` with `q ≠ j` (self-pairs are left out
-/// entirely). Sorting them by similarity and sweeping a threshold down, precision stays 100 %
+/// entirely; for symmetric matrices every unordered pair counts twice, which leaves the ratio
+/// unchanged). Sorting them by similarity and sweeping a threshold down, precision stays 100 %
 /// until the first false positive; with `θ*` = its similarity (the largest similarity over all
 /// irrelevant pairs) the result is `#{relevant pairs with s > θ*} / #{relevant pairs}`.
 ///

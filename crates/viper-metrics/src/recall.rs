@@ -41,8 +41,8 @@ impl RecallAtK {
 /// - **Queries without a relevant frame are excluded** from the denominator
 ///   ([`RecallAtK::evaluated_queries`]): such a query can never be a hit whatever the
 ///   descriptors, so counting it would mix ground-truth coverage into a retrieval score. This
-///   is the usual place-recognition convention (NetVLAD and successors evaluate only queries
-///   with a ground-truth match). Note the contrast with R@100P, where AirLoop counts them as 0.
+///   is the usual place-recognition convention (recall@k is measured over queries that have a
+///   ground-truth match). Note the contrast with R@100P, where AirLoop counts them as 0.
 /// - With no evaluated query every recall is 0. `k = 0` gives 0.
 ///
 /// `O(N²)` time (two passes per row), `O(N)` extra memory, rows in parallel.
