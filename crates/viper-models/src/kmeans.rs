@@ -23,7 +23,7 @@ pub struct KMeans {
 
 /// Cluster the rows of `data` (n×c, row-major) into `k` clusters.
 pub fn kmeans(data: &[f32], c: usize, k: usize, iterations: usize, seed: u64) -> Result<KMeans> {
-    if c == 0 || data.len() % c != 0 {
+    if c == 0 || !data.len().is_multiple_of(c) {
         candle_core::bail!(
             "k-means: data length {} is not a multiple of the dimension {c}",
             data.len()
@@ -149,10 +149,10 @@ mod tests {
         let km = kmeans(&data, 2, 3, 50, 7).unwrap();
         // each blob of 30 consecutive points maps to exactly one cluster, all three distinct
         let labels: Vec<usize> = (0..3).map(|b| km.assignment[b * 30]).collect();
-        for b in 0..3 {
+        for (b, &label) in labels.iter().enumerate() {
             assert!(km.assignment[b * 30..(b + 1) * 30]
                 .iter()
-                .all(|&a| a == labels[b]));
+                .all(|&a| a == label));
         }
         assert!(labels[0] != labels[1] && labels[1] != labels[2] && labels[0] != labels[2]);
         // each centroid is near its blob centre (noise sd 0.1, 30 points → mean error ~0.02)

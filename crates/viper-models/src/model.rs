@@ -221,7 +221,7 @@ impl Model {
         })
     }
 
-    /// Descriptors B×d of NCHW RGB images in [0,1]. `Mode::Train` uses and updates the
+    /// Descriptors B×d of NCHW RGB images in \[0, 1\]. `Mode::Train` uses and updates the
     /// BatchNorm batch statistics (NetVLAD); `Mode::Eval` uses the running ones.
     pub fn forward(&self, images: &Tensor, mode: Mode) -> anyhow::Result<Tensor> {
         let x = self.local_features(images)?;

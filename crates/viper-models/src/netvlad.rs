@@ -82,7 +82,7 @@ pub struct NetVladClassic {
 
 impl NetVladClassic {
     /// K clusters over C-dim features, output d. Before [`Self::init_from_features`] the
-    /// centroids are U[0,1) (as Nanne) and the assignment weights PyTorch-default.
+    /// centroids are U\[0, 1) (as Nanne) and the assignment weights PyTorch-default.
     pub fn new(vb: VarBuilder, c: usize, k: usize, d: usize) -> Result<Self> {
         let centroids =
             vb.get_with_hints((k, c), "centroids", Init::Uniform { lo: 0.0, up: 1.0 })?;

@@ -90,7 +90,7 @@ pub struct VitProfile {
     /// Whether the ViT is trained (false: frozen, as in the paper).
     #[serde(default)]
     pub trainable: bool,
-    /// Apply ImageNet mean/std to the [0,1] input (DINOv2 was trained so; default true).
+    /// Apply ImageNet mean/std to the \[0, 1\] input (DINOv2 was trained so; default true).
     #[serde(default = "yes")]
     pub imagenet_normalize: bool,
 }
@@ -203,7 +203,15 @@ impl ModelProfile {
                     .vit
                     .as_ref()
                     .ok_or("backbone = \"dinov2\" needs a [vit] table")?;
-                if v.embed_dim % v.num_heads != 0 {
+                if v.patch_size == 0
+                    || v.embed_dim == 0
+                    || v.num_heads == 0
+                    || v.ffn_hidden == 0
+                    || v.pos_grid == 0
+                {
+                    return Err("vit: patch_size, embed_dim, num_heads, ffn_hidden and pos_grid must be positive".into());
+                }
+                if !v.embed_dim.is_multiple_of(v.num_heads) {
                     return Err(format!(
                         "vit.embed_dim {} is not a multiple of vit.num_heads {}",
                         v.embed_dim, v.num_heads

@@ -6,7 +6,7 @@
 //! primitive ops (differentiable), exact GELU (`gelu_erf`), and DINOv2's bicubic
 //! position-embedding interpolation (`scale_factor = (n + 0.1)/M`, A = −0.75,
 //! align_corners = False) applied to rows and columns separately so that non-square inputs
-//! get a correctly oriented grid. Inputs are RGB in [0,1]; the ImageNet mean/std
+//! get a correctly oriented grid. Inputs are RGB in \[0, 1\]; the ImageNet mean/std
 //! normalisation DINOv2 was trained with is applied inside (`imagenet_normalize`).
 
 use crate::layers::{LayerNorm, Linear};
@@ -202,7 +202,7 @@ impl DinoVit {
         }
     }
 
-    /// Images B×3×H×W in [0,1] → local features B×(h·w)×D of the chosen facet (patch tokens
+    /// Images B×3×H×W in \[0, 1\] → local features B×(h·w)×D of the chosen facet (patch tokens
     /// only, row-major over the h×w patch grid). H and W are centre-cropped to multiples of
     /// the patch size.
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {

@@ -123,11 +123,11 @@ fn vit_gradients_match_finite_differences() {
     check_gradients(&loss, &m.trainable_vars(), 2, 1e-4);
 }
 
+/// A head's forward on local features B×N×C.
+type HeadFn = Box<dyn Fn(&candle_core::Tensor) -> candle_core::Tensor>;
+
 /// Heads alone, with the gradient with respect to their input features too.
-fn head_check(
-    build: &dyn Fn(&ParamStore) -> Box<dyn Fn(&candle_core::Tensor) -> candle_core::Tensor>,
-    positive: bool,
-) {
+fn head_check(build: &dyn Fn(&ParamStore) -> HeadFn, positive: bool) {
     let store = ParamStore::new(21);
     let f = build(&store);
     let x = rand_tensor(&[3, 5, 4], 22, DType::F64);
