@@ -100,12 +100,12 @@ impl Look {
             sun_azimuth: None,
             sun_strength: 0.0,
             sun_colour: [1.0; 3],
-            ambient: [0.78, 0.80, 0.84],
-            fog_distance: 140.0,
-            fog_colour: [0.72, 0.74, 0.76],
-            noise: 0.025,
-            saturation: 0.55,
-            tint: [0.95, 0.98, 1.04],
+            ambient: [0.52, 0.55, 0.6],
+            fog_distance: 80.0,
+            fog_colour: [0.66, 0.68, 0.71],
+            noise: 0.03,
+            saturation: 0.4,
+            tint: [0.9, 0.96, 1.06],
             ..Look::sun()
         }
     }

@@ -208,3 +208,46 @@ pub fn tartanair(cfg: &TartanAirConfig, seed: u64) -> Vec<(String, f64)> {
     }
     out
 }
+
+/// Mean absolute difference of two 8-bit images, on the [0, 1] scale.
+pub fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).abs())
+        .sum::<f64>()
+        / a.len().max(1) as f64
+        / 255.0
+}
+
+/// Appearance gap between two looks of one world: `(same place under the other look, another
+/// place — `offset` samples further — under the same look)`, mean absolute pixel differences
+/// over `poses`. A shift "strong enough to forget" makes the first larger than the second.
+pub fn appearance_gap(
+    world: &World,
+    a: &crate::look::Look,
+    b: &crate::look::Look,
+    poses: &[Pose],
+    k: &Intrinsics,
+    offset: usize,
+) -> (f64, f64) {
+    let ra: Vec<Vec<u8>> = poses
+        .par_iter()
+        .map(|p| render(world, a, k, p, 1).rgb)
+        .collect();
+    let rb: Vec<Vec<u8>> = poses
+        .par_iter()
+        .map(|p| render(world, b, k, p, 2).rgb)
+        .collect();
+    let same = ra
+        .iter()
+        .zip(&rb)
+        .map(|(x, y)| mean_abs_diff(x, y))
+        .sum::<f64>()
+        / poses.len().max(1) as f64;
+    let n = poses.len().saturating_sub(offset).max(1);
+    let other = (0..poses.len().saturating_sub(offset))
+        .map(|i| mean_abs_diff(&ra[i], &ra[i + offset]))
+        .sum::<f64>()
+        / n as f64;
+    (same, other)
+}

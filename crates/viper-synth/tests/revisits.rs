@@ -67,3 +67,41 @@ fn the_worlds_have_revisits_where_the_design_puts_them() {
         assert!(frac > 0.0, "{label}: {frac}");
     }
 }
+
+#[test]
+fn night_and_winter_change_a_place_more_than_moving_to_another_place() {
+    use viper_synth::camera::Intrinsics;
+    use viper_synth::revisits::appearance_gap;
+    use viper_synth::worlds::{nordland_look, robotcar_look};
+    use viper_synth::writers::{nordland, robotcar};
+    let cfg = SynthConfig::profile(Profile::Quick, 2);
+    let k = Intrinsics::with_focal(24, 32, 24.0);
+    let (lat, plans) = robotcar::scene(&cfg.robotcar, cfg.seed);
+    let poses: Vec<_> = plans[3].poses.iter().step_by(3).copied().collect();
+    let (same, other) = appearance_gap(
+        &lat.world,
+        &robotcar_look("sun"),
+        &robotcar_look("night"),
+        &poses,
+        &k,
+        10,
+    );
+    assert!(
+        same > other,
+        "sun→night at one place {same} vs another sunny place {other}"
+    );
+    let (rail, shots) = nordland::scene(&cfg.nordland, cfg.seed);
+    let poses: Vec<_> = shots.iter().map(|s| s.poses[0]).collect();
+    let (same, other) = appearance_gap(
+        &rail.world,
+        &nordland_look("summer"),
+        &nordland_look("winter"),
+        &poses,
+        &k,
+        10,
+    );
+    assert!(
+        same > other,
+        "summer→winter at one place {same} vs another summer place {other}"
+    );
+}
