@@ -3,7 +3,10 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_table;
 mod bench_train;
+mod cells;
+mod table;
 
 #[derive(Parser)]
 #[command(name = "xtask", about = "viper-rs project tasks")]
@@ -18,6 +21,10 @@ enum Task {
     Hello,
     /// Time a VGG-19 CPU training step: stock candle vs viper-kernels (issue 7).
     BenchTrain(bench_train::Args),
+    /// Table I: the 10 method rows on the three datasets (synthetic worlds unless --data-root).
+    BenchTable(bench_table::TableArgs),
+    /// Table III: the ablation variants of VIPeR (mining, memory, distillation).
+    Ablation(bench_table::TableArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -26,6 +33,8 @@ fn main() -> anyhow::Result<()> {
             println!("xtask ready");
             Ok(())
         }
+        Task::BenchTable(args) => bench_table::run_table(&args, "Table I: R@100P continual metrics", bench_table::TABLE1, "table1").map(|_| ()),
+        Task::Ablation(args) => bench_table::run_table(&args, "Table III: ablation of VIPeR (GeM)", bench_table::TABLE3, "table3").map(|_| ()),
         Task::BenchTrain(args) => bench_train::run(args),
     }
 }

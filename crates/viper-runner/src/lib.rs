@@ -1,6 +1,7 @@
 //! The continual trainer behind `viper train` and the shared pieces of the `viper` CLI.
 //!
 //! * [`method`]: methods as data (memory, miner, triplet shape, regularizers, optimizer).
+//! * [`trainer`]: the one training loop for every method, evaluation, checkpoints and resume.
 //! * [`optim`]: SGD with momentum, PyTorch semantics (candle-nn's SGD has no momentum).
 //! * [`run`]: run identity and hash, run directory layout, `result.json` schema.
 //! * [`atomic`]: atomic file writes for results and checkpoints.
@@ -12,3 +13,4 @@ pub mod method;
 pub mod npy;
 pub mod optim;
 pub mod run;
+pub mod trainer;

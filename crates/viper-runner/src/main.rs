@@ -27,6 +27,8 @@ enum Command {
     Query(cli::describe::QueryArgs),
     /// Render the procedural benchmark worlds in the RobotCar, Nordland and TartanAir layouts.
     Synth(cli::synth::SynthArgs),
+    /// Train one method on one dataset through all its environments (the continual run).
+    Train(cli::train::TrainArgs),
 }
 
 fn main() -> ExitCode {
@@ -38,6 +40,7 @@ fn main() -> ExitCode {
         Command::Describe(args) => cli::describe::run(args),
         Command::Query(args) => cli::describe::run_query(args),
         Command::Synth(args) => cli::synth::run(args),
+        Command::Train(args) => cli::train::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

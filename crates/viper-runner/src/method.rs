@@ -10,6 +10,7 @@ use anyhow::{bail, Context};
 use serde::{Deserialize, Serialize};
 
 use crate::optim::SgdConfig;
+pub use viper_regularizers::RegularizerConfig;
 
 /// One method: everything that distinguishes VIPeR from its baselines.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -108,85 +109,6 @@ impl TripletShape {
     /// Images in one forward pass.
     pub fn images_per_step(&self) -> usize {
         self.anchors * (1 + self.positives + self.negatives)
-    }
-}
-
-/// One regularizer term and its weight λ.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
-pub enum RegularizerConfig {
-    /// Relational memory-aware synapses.
-    Rmas {
-        /// λ.
-        weight: f64,
-        /// `"abs"` (default, official code) or `"squared"`.
-        #[serde(default = "default_importance")]
-        importance: String,
-    },
-    /// Probabilistic knowledge distillation (VIPeR).
-    Pkd {
-        /// λ.
-        weight: f64,
-        /// `"paper"` (H/√d, default) or `"official"` (0.01/32).
-        #[serde(default = "default_pkd_scale")]
-        scale: String,
-    },
-    /// Relational knowledge distillation (AirLoop).
-    Rkd {
-        /// λ.
-        weight: f64,
-    },
-    /// Angular knowledge distillation (InCloud).
-    Akd {
-        /// λ.
-        weight: f64,
-        /// Margin on the angle tensor.
-        margin: f64,
-    },
-    /// Elastic weight consolidation.
-    Ewc {
-        /// λ.
-        weight: f64,
-    },
-    /// Synaptic intelligence.
-    Si {
-        /// c.
-        weight: f64,
-        /// Damping ξ.
-        xi: f64,
-    },
-}
-
-fn default_importance() -> String {
-    "abs".into()
-}
-fn default_pkd_scale() -> String {
-    "paper".into()
-}
-
-impl RegularizerConfig {
-    /// The term's name as in tables and logs.
-    pub fn name(&self) -> &'static str {
-        match self {
-            Self::Rmas { .. } => "rmas",
-            Self::Pkd { .. } => "pkd",
-            Self::Rkd { .. } => "rkd",
-            Self::Akd { .. } => "akd",
-            Self::Ewc { .. } => "ewc",
-            Self::Si { .. } => "si",
-        }
-    }
-
-    /// λ.
-    pub fn weight(&self) -> f64 {
-        match self {
-            Self::Rmas { weight, .. }
-            | Self::Pkd { weight, .. }
-            | Self::Rkd { weight }
-            | Self::Akd { weight, .. }
-            | Self::Ewc { weight }
-            | Self::Si { weight, .. } => *weight,
-        }
     }
 }
 
@@ -304,10 +226,12 @@ impl MethodConfig {
                     bail!("memory.omega must lie in [0, 1], got {omega}");
                 }
             }
-            MemoryConfig::Incloud { capacity, pairs } => {
-                if *capacity < 32 || *pairs == 0 {
-                    bail!("memory.capacity must be ≥ 32 and memory.pairs ≥ 1");
-                }
+            MemoryConfig::Incloud { capacity, pairs } if *capacity < 32 || *pairs == 0 => {
+                bail!("memory.capacity must be ≥ 32 and memory.pairs ≥ 1")
+            }
+            // Replayed pairs are appended to the [anchors | positives | negatives] blocks.
+            MemoryConfig::Incloud { .. } if t.positives != 1 || t.negatives != 1 => {
+                bail!("memory kind \"incloud\" needs triplet.positives = triplet.negatives = 1")
             }
             _ => {}
         }
@@ -315,10 +239,8 @@ impl MethodConfig {
             MinerConfig::Adaptive {
                 easier_threshold,
                 harder_threshold,
-            } => {
-                if !(*easier_threshold >= 0.0 && *harder_threshold >= 0.0) {
-                    bail!("miner thresholds must be ≥ 0");
-                }
+            } if !(*easier_threshold >= 0.0 && *harder_threshold >= 0.0) => {
+                bail!("miner thresholds must be ≥ 0")
             }
             MinerConfig::Smart { target_active } if !(0.0..=1.0).contains(target_active) => {
                 bail!("miner.target_active must lie in [0, 1], got {target_active}")
@@ -326,26 +248,10 @@ impl MethodConfig {
             _ => {}
         }
         for (i, r) in self.regularizers.iter().enumerate() {
-            let w = r.weight();
-            if !(w.is_finite() && w >= 0.0) {
-                bail!(
-                    "regularizers[{i}] ({}): weight must be finite and ≥ 0, got {w}",
-                    r.name()
-                );
-            }
-            match r {
-                RegularizerConfig::Rmas { importance, .. }
-                    if importance != "abs" && importance != "squared" =>
-                {
-                    bail!("regularizers[{i}] (rmas): importance must be \"abs\" or \"squared\", got {importance:?}")
-                }
-                RegularizerConfig::Pkd { scale, .. } if scale != "paper" && scale != "official" => {
-                    bail!("regularizers[{i}] (pkd): scale must be \"paper\" or \"official\", got {scale:?}")
-                }
-                _ => {}
-            }
-            if self.regularizers[..i].iter().any(|o| o.name() == r.name()) {
-                bail!("regularizers[{i}]: term {} appears twice", r.name());
+            r.validate()
+                .with_context(|| format!("regularizers[{i}] ({})", r.kind()))?;
+            if self.regularizers[..i].iter().any(|o| o.kind() == r.kind()) {
+                bail!("regularizers[{i}]: term {} appears twice", r.kind());
             }
         }
         self.optimizer.validate()

@@ -71,10 +71,11 @@ pub struct RunResult {
     pub spec_hash: String,
     /// Environment names in training order.
     pub environments: Vec<String>,
-    /// (T+1)×T R@100P: row 0 before training, row i+1 after training environment i.
-    pub matrix: Vec<Vec<f64>>,
-    /// AP/BWT/FWT in both conventions.
-    pub metrics: Metrics,
+    /// R@100P: `matrix[i][j]` after training environment i on environment j, with the
+    /// before-training row as `baseline`.
+    pub evaluation: viper_metrics::EvalMatrix,
+    /// AP/BWT/FWT in the Díaz-Rodríguez (default) and GEM conventions.
+    pub metrics: viper_metrics::ContinualMetrics,
     /// Per-environment training statistics.
     pub timings: Vec<EnvTiming>,
     /// Total wall time of the run in seconds (resumed runs: summed over sessions).
@@ -85,37 +86,6 @@ pub struct RunResult {
     pub git_revision: Option<String>,
     /// `viper` version.
     pub version: String,
-}
-
-/// Summary metrics of the evaluation matrix.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Metrics {
-    /// Díaz-Rodríguez et al. (the default; Table I).
-    pub dr: DrMetrics,
-    /// GEM (Lopez-Paz & Ranzato), FWT against the before-training row.
-    pub gem: GemMetrics,
-}
-
-/// Díaz-Rodríguez et al. 2018.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct DrMetrics {
-    /// Mean of P[i][j], i ≥ j.
-    pub ap: f64,
-    /// Mean over i > j of P[i][j] − P[j][j].
-    pub bwt: f64,
-    /// Mean of P[i][j], i < j.
-    pub fwt: f64,
-}
-
-/// GEM.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct GemMetrics {
-    /// Mean of the last row.
-    pub acc: f64,
-    /// Mean over j < T−1 of P[T−1][j] − P[j][j].
-    pub bwt: f64,
-    /// Mean over j ≥ 1 of P[j−1][j] − b_j.
-    pub fwt: f64,
 }
 
 /// Statistics of training one environment.

@@ -5,3 +5,4 @@ pub mod describe;
 pub mod metrics;
 pub mod model;
 pub mod synth;
+pub mod train;

@@ -1,0 +1,608 @@
+//! The continual trainer: one loop for every method (PROTOCOL.md, Training).
+//!
+//! ```text
+//! evaluate every environment (the before-training row)
+//! for each environment e:
+//!     memory.begin_environment; regularizers.begin_environment(e)
+//!     for each epoch, for each batch of 8 consecutive frames:
+//!         insert the frames into the memory
+//!         if the memory holds ≥ 32 frames and tuples can be drawn (10 tries):
+//!             forward the tuples → miner picks → triplet loss + Σ λ·term
+//!             backward → after-backward hooks → SGD → after-step hooks → miner observes
+//!         every N steps: checkpoint
+//!     regularizers.end_environment; teacher ← copy of the model; InCloud: remember pairs
+//!     evaluate every environment (row e + 1); checkpoint
+//! ```
+//! A checkpoint holds everything the loop reads (model, optimizer, memory, miner, regularizer
+//! and RNG state, position in the stream), so `--resume` continues with identical numbers.
+
+mod checkpoint;
+mod eval;
+mod frames;
+mod loss;
+
+use std::collections::HashSet;
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::Optimizer;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use viper_datasets::{Cut, Dataset, DatasetSpec, RelevanceCache, Split};
+use viper_memory::{
+    AnyMemory, BalancedPairConfig, BalancedPairMemory, Cuts, ReplayMemory, TupleSpec,
+};
+use viper_mining::{AnyMiner, Miner};
+use viper_models::{AggregatorKind, Mode, Model, ModelProfile};
+use viper_regularizers::{Regularization, Regularizer, StepContext};
+
+pub use checkpoint::Progress;
+pub use frames::FrameId;
+pub use loss::{l2_normalize, triplet_loss, TripletLoss};
+
+use crate::method::{MemoryConfig, MinerConfig, TripletShape};
+use crate::optim::SgdMomentum;
+use crate::run::{RunDir, RunResult, RunSpec};
+use frames::FrameBook;
+
+/// Frames the memory must hold before a step is taken (AirLoop's `min_sample_size`).
+pub const MIN_MEMORY_FRAMES: usize = 32;
+/// Tries to draw valid tuples before the step is skipped.
+pub const MAX_TUPLE_TRIES: usize = 10;
+
+/// Options that do not change the numbers.
+#[derive(Debug, Clone, Default)]
+pub struct TrainOptions {
+    /// Hide progress bars.
+    pub quiet: bool,
+    /// Relevance cache directory (default `RUN_DIR/cache`).
+    pub cache_dir: Option<std::path::PathBuf>,
+    /// Stop (as if killed) after this many optimizer steps: for tests of `--resume`.
+    pub stop_after_steps: Option<u64>,
+}
+
+/// Why a run stopped early on purpose.
+#[derive(Debug)]
+pub struct Stopped;
+impl std::fmt::Display for Stopped {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "stopped after the requested number of steps")
+    }
+}
+impl std::error::Error for Stopped {}
+
+/// What the loop owns.
+pub(crate) struct Trainer {
+    pub(crate) spec: RunSpec,
+    pub(crate) dir: RunDir,
+    pub(crate) dataset: Dataset,
+    pub(crate) size: [usize; 2],
+    pub(crate) epochs: Vec<u32>,
+    pub(crate) model: Model,
+    pub(crate) teacher: Option<Model>,
+    pub(crate) vars: Vec<(String, candle_core::Var)>,
+    pub(crate) optimizer: SgdMomentum,
+    pub(crate) memory: AnyMemory<FrameId>,
+    pub(crate) pairs: Option<BalancedPairMemory<FrameId>>,
+    pub(crate) miner: AnyMiner,
+    pub(crate) regularization: Regularization,
+    pub(crate) rng: ChaCha8Rng,
+    pub(crate) book: FrameBook,
+    pub(crate) progress: Progress,
+    options: TrainOptions,
+    session_start: Instant,
+}
+
+fn memory_of(config: &MemoryConfig) -> anyhow::Result<AnyMemory<FrameId>> {
+    use viper_memory::{MemoryConfig as M, MultiStageConfig, NaiveQueueConfig};
+    let m = match config {
+        MemoryConfig::NaiveQueue { capacity } | MemoryConfig::Incloud { capacity, .. } => {
+            M::Naive(NaiveQueueConfig {
+                capacity: *capacity,
+            })
+        }
+        MemoryConfig::MultiStage {
+            sensory,
+            working,
+            long_term,
+            omega,
+        } => M::MultiStage(MultiStageConfig {
+            sensory: *sensory,
+            working: *working,
+            long_term: *long_term,
+            omega: *omega,
+            ..MultiStageConfig::default()
+        }),
+    };
+    m.build().map_err(|e| anyhow::anyhow!("memory: {e}"))
+}
+
+fn miner_of(config: &MinerConfig, seed: u64) -> AnyMiner {
+    use viper_mining::{AdaptiveConfig, MinerConfig as M, SmartConfig};
+    match config {
+        MinerConfig::Random => M::Random {
+            seed: seed ^ 0x6d69_6e65,
+        },
+        MinerConfig::Hard => M::Hard,
+        MinerConfig::Adaptive {
+            easier_threshold,
+            harder_threshold,
+        } => M::Adaptive(AdaptiveConfig {
+            t_d: *easier_threshold as f32,
+            t_e: *harder_threshold as f32,
+        }),
+        MinerConfig::Smart { target_active } => M::Smart(SmartConfig {
+            target_active_fraction: *target_active as f32,
+            ..SmartConfig::default()
+        }),
+    }
+    .build()
+}
+
+/// The dataset's training cuts as the memory's inclusive cuts (`R ≥ pos` positive, `R ≤ neg`
+/// negative); strict cuts move to the next float. No cut → NaN (the try fails, as in AirLoop).
+fn memory_cuts(rule: &viper_datasets::RelevanceRule, row: &[f32]) -> Cuts {
+    let Some(c) = rule.train_cuts(row) else {
+        return Cuts {
+            pos: f32::NAN,
+            neg: f32::NAN,
+        };
+    };
+    let pos = match c.positive {
+        Cut::AtLeast(v) => v,
+        Cut::Above(v) => v.next_up(),
+        _ => f32::NAN,
+    };
+    let neg = match c.negative {
+        Cut::AtMost(v) => v,
+        Cut::Below(v) => v.next_down(),
+        _ => f32::NAN,
+    };
+    Cuts { pos, neg }
+}
+
+fn bar(len: u64, label: &str, options: &TrainOptions) -> ProgressBar {
+    // indicatif draws on stderr only when it is a terminal; subprocesses stay silent.
+    let pb = ProgressBar::new(len);
+    if options.quiet {
+        pb.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    pb.set_style(
+        ProgressStyle::with_template("{prefix:>14} [{bar:30}] {pos}/{len} {msg} (ETA {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_prefix(label.to_string());
+    pb
+}
+
+/// Outcome of one incoming batch.
+enum StepOutcome {
+    Trained { images: usize },
+    Skipped,
+}
+
+impl Trainer {
+    /// Builds a fresh trainer for `spec` (nothing trained yet).
+    fn new(spec: RunSpec, dir: RunDir, options: TrainOptions) -> anyhow::Result<Self> {
+        let dataset_spec = DatasetSpec::resolve(&spec.dataset)?;
+        let dataset = Dataset::open(&spec.root, dataset_spec).with_context(|| {
+            format!(
+                "opening dataset {} under {}",
+                spec.dataset,
+                spec.root.display()
+            )
+        })?;
+        let epochs = dataset.spec().epochs();
+        let profile = ModelProfile::load(&spec.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let aggregator: AggregatorKind = spec
+            .aggregator
+            .parse()
+            .map_err(|e: String| anyhow::anyhow!(e))?;
+        let device = Device::Cpu;
+        let model = Model::new(&profile, aggregator, spec.seed, DType::F32, &device)?;
+        let size = [profile.input_height, profile.input_width];
+        let vars = model.trainable_vars();
+        let optimizer = SgdMomentum::new(
+            vars.iter().map(|(_, v)| v.clone()).collect(),
+            spec.method.optimizer,
+        )?;
+        let memory = memory_of(&spec.method.memory)?;
+        let pairs = match spec.method.memory {
+            MemoryConfig::Incloud { pairs, .. } => {
+                Some(BalancedPairMemory::new(BalancedPairConfig {
+                    capacity: pairs,
+                }))
+            }
+            _ => None,
+        };
+        let miner = miner_of(&spec.method.miner, spec.seed);
+        let regularization = Regularization::from_configs(&spec.method.regularizers)?;
+        let book = FrameBook::new(&dataset, size);
+        let progress = Progress::new(dataset.spec().environments.len());
+        Ok(Self {
+            rng: ChaCha8Rng::seed_from_u64(spec.seed),
+            spec,
+            dir,
+            dataset,
+            size,
+            epochs,
+            model,
+            teacher: None,
+            vars,
+            optimizer,
+            memory,
+            pairs,
+            miner,
+            regularization,
+            book,
+            progress,
+            options,
+            session_start: Instant::now(),
+        })
+    }
+
+    fn log(&self, line: &str) {
+        let path = self.dir.log();
+        if let Ok(mut f) = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+        {
+            let _ = writeln!(f, "{line}");
+        }
+    }
+
+    fn env_names(&self) -> Vec<String> {
+        self.dataset.spec().environments.clone()
+    }
+
+    fn evaluate(&self, sets: &[eval::TestSet], label: &str) -> anyhow::Result<Vec<f64>> {
+        let total: usize = sets.iter().map(|s| s.n).sum();
+        let pb = bar(total as u64, label, &self.options);
+        let row = eval::evaluate_all(&self.model, &self.dataset, sets, self.size, &pb)?;
+        pb.finish_and_clear();
+        Ok(row)
+    }
+
+    fn tuple_ids(&mut self) -> Option<Vec<FrameId>> {
+        let shape = self.spec.method.triplet;
+        if self.memory.len() < MIN_MEMORY_FRAMES {
+            return None;
+        }
+        let spec = TupleSpec {
+            anchors: shape.anchors,
+            positives: shape.positives,
+            negatives: shape.negatives,
+            max_tries: MAX_TUPLE_TRIES,
+        };
+        let rule = self.book.rule().clone();
+        let cuts = move |row: &[f32]| memory_cuts(&rule, row);
+        let batch = self.memory.sample(&spec, &cuts, &mut self.rng).ok()?;
+        Some(batch.items().into_iter().copied().collect())
+    }
+
+    /// InCloud replay: `anchors` stored pairs, each with a negative drawn from the other stored
+    /// frames (up to 10 tries per anchor; pairs without one are dropped).
+    fn replay_triplets(&mut self, anchors: usize) -> Vec<(FrameId, FrameId, FrameId)> {
+        use rand::Rng;
+        let Some(pairs) = &self.pairs else {
+            return Vec::new();
+        };
+        if pairs.is_empty() {
+            return Vec::new();
+        }
+        let drawn: Vec<(FrameId, FrameId)> = pairs
+            .sample(anchors, &mut self.rng)
+            .into_iter()
+            .map(|p| (p.anchor, p.positive))
+            .collect();
+        let pool: Vec<FrameId> = pairs
+            .pairs()
+            .iter()
+            .flat_map(|p| [p.anchor, p.positive])
+            .collect();
+        let mut out = Vec::new();
+        for (a, p) in drawn {
+            for _ in 0..MAX_TUPLE_TRIES {
+                let n = pool[self.rng.random_range(0..pool.len())];
+                let r = self.book.relevance(&a, &n);
+                if memory_cuts(self.book.rule(), &[r]).neg >= r {
+                    out.push((a, p, n));
+                    break;
+                }
+            }
+        }
+        out
+    }
+
+    fn images_tensor(&mut self, ids: &[FrameId]) -> anyhow::Result<Tensor> {
+        let mut data = Vec::with_capacity(ids.len() * 3 * self.size[0] * self.size[1]);
+        for id in ids {
+            data.extend_from_slice(&self.book.image(*id)?);
+        }
+        Ok(Tensor::from_vec(
+            data,
+            (ids.len(), 3, self.size[0], self.size[1]),
+            self.model.device(),
+        )?)
+    }
+
+    /// One incoming batch: insert, then (maybe) one optimizer step.
+    fn train_batch(
+        &mut self,
+        batch: viper_datasets::Batch,
+        env: usize,
+    ) -> anyhow::Result<StepOutcome> {
+        let per_image = 3 * self.size[0] * self.size[1];
+        let ids: Vec<FrameId> = (0..batch.len())
+            .map(|k| FrameId {
+                env,
+                index: batch.first + k,
+            })
+            .collect();
+        for (k, id) in ids.iter().enumerate() {
+            self.book.put_image(
+                *id,
+                batch.images[k * per_image..(k + 1) * per_image].to_vec(),
+            );
+        }
+        {
+            let book = &self.book;
+            let relevance = |a: &FrameId, b: &FrameId| book.relevance(a, b);
+            self.memory.insert_batch(ids, &relevance, &mut self.rng);
+        }
+        let keep: HashSet<FrameId> = self.memory_ids();
+        self.book.retain_images(&keep);
+
+        let Some(mut ids) = self.tuple_ids() else {
+            return Ok(StepOutcome::Skipped);
+        };
+        let mut shape: TripletShape = self.spec.method.triplet;
+        let replay = self.replay_triplets(shape.anchors);
+        if !replay.is_empty() {
+            // [A | P | N] with the replay triplets appended to each block (m = n = 1 for InCloud).
+            let a = shape.anchors;
+            let mut merged = ids[..a].to_vec();
+            merged.extend(replay.iter().map(|t| t.0));
+            merged.extend_from_slice(&ids[a..2 * a]);
+            merged.extend(replay.iter().map(|t| t.1));
+            merged.extend_from_slice(&ids[2 * a..3 * a]);
+            merged.extend(replay.iter().map(|t| t.2));
+            ids = merged;
+            shape.anchors += replay.len();
+        }
+        let images = self.images_tensor(&ids)?;
+        let descriptors = self.model.forward(&images, Mode::Train)?;
+        let teacher_descriptors = match (&self.teacher, self.regularization.needs_teacher()) {
+            (Some(t), true) => Some(t.forward(&images, Mode::Eval)?.detach()),
+            _ => None,
+        };
+        let triplet = triplet_loss(&descriptors, &shape, &mut self.miner)?;
+        let ctx = StepContext {
+            descriptors: &descriptors,
+            teacher_descriptors: teacher_descriptors.as_ref(),
+            vars: &self.vars,
+        };
+        let terms = self.regularization.step_losses(&ctx)?;
+        let mut total = triplet.loss.clone();
+        if let Some(reg) = Regularization::weighted_sum(&terms)? {
+            total = (total + reg)?;
+        }
+        let value: f32 = total.to_scalar()?;
+        if !value.is_finite() {
+            let parts: Vec<String> = terms
+                .iter()
+                .map(|t| format!("{}={:?}", t.name, t.loss.to_scalar::<f32>().ok()))
+                .collect();
+            bail!(
+                "non-finite loss {value} at environment {} step {} (triplet {:?}, terms [{}]); \
+                 the last good checkpoint in {} is intact",
+                self.env_names()[env],
+                self.progress.global_step + 1,
+                triplet.loss.to_scalar::<f32>().ok(),
+                parts.join(", "),
+                self.dir.checkpoint().display()
+            );
+        }
+        let grads = total.backward()?;
+        self.regularization.after_backward(&grads, &self.vars)?;
+        self.optimizer.step(&grads)?;
+        self.regularization.after_optimizer_step(&self.vars)?;
+        self.miner.observe(&triplet.per_anchor);
+        self.progress.last_loss = Some(value as f64);
+        Ok(StepOutcome::Trained { images: ids.len() })
+    }
+
+    fn memory_ids(&self) -> HashSet<FrameId> {
+        let store = self.memory.store();
+        let mut keep: HashSet<FrameId> = store
+            .occupied_slots()
+            .into_iter()
+            .filter_map(|s| store.item(s).copied())
+            .collect();
+        if let Some(p) = &self.pairs {
+            keep.extend(p.pairs().iter().flat_map(|p| [p.anchor, p.positive]));
+        }
+        keep
+    }
+
+    fn begin_environment(&mut self, env: usize) -> anyhow::Result<()> {
+        self.book.load_environment(&self.dataset, env)?;
+        self.memory.begin_environment(&mut self.rng);
+        self.regularization.begin_environment(env, &self.vars)?;
+        self.progress.begin_environment(env);
+        Ok(())
+    }
+
+    fn end_environment(&mut self, env: usize) -> anyhow::Result<()> {
+        self.regularization.end_environment(&self.vars)?;
+        self.teacher = Some(self.model.frozen_copy()?);
+        if let Some(pairs) = &mut self.pairs {
+            let store = self.memory.store();
+            let frames: Vec<FrameId> = store
+                .occupied_slots()
+                .into_iter()
+                .filter_map(|s| store.item(s).copied())
+                .collect();
+            let book = &self.book;
+            let rule = book.rule();
+            let is_positive = |a: &FrameId, b: &FrameId| {
+                let r = book.relevance(a, b);
+                r >= memory_cuts(rule, &[r]).pos
+            };
+            pairs.add_environment(env, &frames, &is_positive, &mut self.rng);
+        }
+        Ok(())
+    }
+
+    /// Runs (or continues) the whole sequence and writes `result.json`.
+    fn run(&mut self) -> anyhow::Result<RunResult> {
+        let cache = RelevanceCache::new(
+            self.options
+                .cache_dir
+                .clone()
+                .unwrap_or_else(|| self.dir.root().join("cache")),
+        );
+        let sets = eval::load_test_sets(&self.dataset, &cache)?;
+        let names = self.env_names();
+        if self.progress.baseline.is_none() {
+            let row = self.evaluate(&sets, "eval (init)")?;
+            self.log(&format!("before training: {row:?}"));
+            self.progress.baseline = Some(row);
+        }
+        while self.progress.env < names.len() {
+            let env = self.progress.env;
+            if !self.progress.env_started {
+                self.begin_environment(env)?;
+            }
+            let epochs = self.epochs.get(env).copied().unwrap_or(1) as usize;
+            while self.progress.epoch < epochs {
+                self.train_epoch(env, &names[env], epochs)?;
+            }
+            let t0 = Instant::now();
+            self.end_environment(env)?;
+            let row = self.evaluate(&sets, &format!("eval ({})", names[env]))?;
+            self.log(&format!("after {}: {row:?}", names[env]));
+            self.progress
+                .finish_environment(&names[env], row, t0.elapsed().as_secs_f64());
+            self.save_checkpoint()?;
+        }
+        let result = self.result()?;
+        crate::atomic::write_json(&self.dir.result(), &result)?;
+        Ok(result)
+    }
+
+    fn train_epoch(&mut self, env: usize, name: &str, epochs: usize) -> anyhow::Result<()> {
+        let stream = self.dataset.stream(Split::Train, name, self.size)?;
+        let total = stream.batch_count();
+        let skip = self.progress.batch;
+        let pb = bar(
+            total as u64,
+            &format!("{name} {}/{epochs}", self.progress.epoch + 1),
+            &self.options,
+        );
+        pb.set_position(skip as u64);
+        for (k, batch) in stream.enumerate() {
+            if k < skip {
+                continue;
+            }
+            let batch = batch?;
+            let t0 = Instant::now();
+            let outcome = self.train_batch(batch, env)?;
+            let dt = t0.elapsed().as_secs_f64();
+            self.progress.record(outcome_images(&outcome), dt);
+            self.progress.batch = k + 1;
+            pb.inc(1);
+            if let Some(l) = self.progress.last_loss {
+                pb.set_message(format!("loss {l:.4}"));
+            }
+            if matches!(outcome, StepOutcome::Trained { .. }) {
+                let step = self.progress.global_step;
+                if self.spec.checkpoint_every > 0 && step.is_multiple_of(self.spec.checkpoint_every) {
+                    self.save_checkpoint()?;
+                }
+                if self.options.stop_after_steps == Some(step) {
+                    pb.finish_and_clear();
+                    return Err(Stopped.into());
+                }
+            }
+        }
+        pb.finish_and_clear();
+        self.progress.epoch += 1;
+        self.progress.batch = 0;
+        Ok(())
+    }
+
+    fn result(&self) -> anyhow::Result<RunResult> {
+        let evaluation = viper_metrics::EvalMatrix::new(
+            self.progress.rows.clone(),
+            self.progress.baseline.clone(),
+        )
+        .map_err(|e| anyhow::anyhow!("evaluation matrix: {e:?}"))?;
+        let metrics = evaluation.summary();
+        Ok(RunResult {
+            schema: 1,
+            spec_hash: self.spec.hash(),
+            spec: self.spec.clone(),
+            environments: self.env_names(),
+            evaluation,
+            metrics,
+            timings: self.progress.timings.clone(),
+            wall_s: self.progress.wall_s + self.session_start.elapsed().as_secs_f64(),
+            peak_rss_bytes: crate::run::peak_rss_bytes(),
+            git_revision: crate::run::git_revision(),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+        })
+    }
+}
+
+fn outcome_images(o: &StepOutcome) -> Option<usize> {
+    match o {
+        StepOutcome::Trained { images } => Some(*images),
+        StepOutcome::Skipped => None,
+    }
+}
+
+/// Starts a new run in `dir` (which must not hold a run already) and trains it to the end.
+pub fn train(spec: RunSpec, dir: &Path, options: TrainOptions) -> anyhow::Result<RunResult> {
+    let run_dir = RunDir::new(dir);
+    if run_dir.spec().exists() {
+        bail!(
+            "{} already holds a run; use `viper train --resume {}` or another --out",
+            dir.display(),
+            dir.display()
+        );
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    crate::atomic::write_json(&run_dir.spec(), &spec)?;
+    let mut trainer = Trainer::new(spec, run_dir, options)?;
+    trainer.log(&format!(
+        "start: method {} hash {}",
+        trainer.spec.method.name,
+        trainer.spec.hash()
+    ));
+    trainer.run()
+}
+
+/// Continues the run in `dir` from its last checkpoint (or from the start if none was written).
+pub fn resume(dir: &Path, options: TrainOptions) -> anyhow::Result<RunResult> {
+    let run_dir = RunDir::new(dir);
+    let spec = run_dir.read_spec().with_context(|| {
+        format!(
+            "{} is not a run directory (no readable spec.json)",
+            dir.display()
+        )
+    })?;
+    if run_dir.result().exists() {
+        return run_dir.read_result();
+    }
+    let mut trainer = Trainer::new(spec, run_dir, options)?;
+    trainer.load_checkpoint()?;
+    trainer.log(&format!("resume at {:?}", trainer.progress.position()));
+    trainer.run()
+}

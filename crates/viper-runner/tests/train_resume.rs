@@ -1,0 +1,177 @@
+//! `viper train` end to end on the quick synthetic Nordland: a run killed with SIGKILL and
+//! resumed gives the same evaluation matrix as an uninterrupted run; result.json is complete.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn viper() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_viper"))
+}
+
+/// Quick worlds and a Nordland spec with short epochs, shared by the tests of this file.
+fn fixture(dir: &Path) -> (PathBuf, PathBuf) {
+    let root = dir.join("worlds");
+    let status = viper()
+        .args(["synth", "--profile", "quick", "--out"])
+        .arg(&root)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let spec = include_str!("../../../datasets-spec/nordland.toml")
+        .replace("epochs = [3, 3, 3, 3]", "epochs = [2, 1, 1, 1]");
+    assert!(
+        spec.contains("epochs = [2, 1, 1, 1]"),
+        "the fixture spec edit did not apply"
+    );
+    let spec_path = dir.join("nordland-short.toml");
+    std::fs::write(&spec_path, spec).unwrap();
+    // VIPeR's memory, miner and PKD plus SI (after-backward and after-step hooks); RMAS is left
+    // out only to keep the test fast.
+    let method = include_str!("../../../configs/methods/viper.toml").replace(
+        "kind = \"rmas\"\nweight = 100.0",
+        "kind = \"si\"\nweight = 0.1",
+    );
+    let method_path = dir.join("method.toml");
+    std::fs::write(&method_path, method).unwrap();
+    (root, spec_path)
+}
+
+fn train(dir: &Path, root: &Path, spec: &Path, out: &Path) -> Command {
+    let mut cmd = viper();
+    cmd.arg("train")
+        .arg("--dataset")
+        .arg(spec)
+        .arg("--root")
+        .arg(root)
+        .arg("--method")
+        .arg(dir.join("method.toml"))
+        .args([
+            "--aggregator",
+            "gem",
+            "--profile",
+            "quick",
+            "--checkpoint-every",
+            "1",
+            "--quiet",
+        ])
+        .arg("--cache-dir")
+        .arg(dir.join("cache"))
+        .arg("--out")
+        .arg(out);
+    cmd
+}
+
+fn result(run: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(run.join("result.json")).unwrap()).unwrap()
+}
+
+fn global_step(run: &Path) -> u64 {
+    std::fs::read_to_string(run.join("progress.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["global_step"].as_u64())
+        .unwrap_or(0)
+}
+
+#[test]
+fn sigkill_and_resume_reproduce_the_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (root, spec) = fixture(dir);
+
+    let full = dir.join("full");
+    let out = train(dir, &root, &spec, &full).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let a = result(&full);
+
+    // Same run, killed (SIGKILL) once a few steps are checkpointed, then resumed.
+    let killed = dir.join("killed");
+    let mut child = train(dir, &root, &spec, &killed)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while global_step(&killed) < 3 {
+        assert!(t0.elapsed() < Duration::from_secs(300), "no progress");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "finished before it could be killed"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL on Unix
+    child.wait().unwrap();
+    assert!(!killed.join("result.json").exists());
+    let out = viper()
+        .arg("train")
+        .arg("--resume")
+        .arg(&killed)
+        .arg("--quiet")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let b = result(&killed);
+
+    assert_eq!(a["evaluation"], b["evaluation"], "resumed run differs");
+    assert_eq!(a["spec_hash"], b["spec_hash"]);
+    // (T+1)×T: 4 rows after the environments plus the before-training baseline of 4.
+    let matrix = a["evaluation"]["matrix"].as_array().unwrap();
+    assert_eq!(matrix.len(), 4);
+    assert!(matrix.iter().all(|r| r.as_array().unwrap().len() == 4));
+    assert_eq!(a["evaluation"]["baseline"].as_array().unwrap().len(), 4);
+    for key in ["ap", "bwt", "fwt", "gem_acc", "gem_bwt", "gem_fwt"] {
+        assert!(a["metrics"][key].as_f64().unwrap().is_finite(), "{key}");
+    }
+    let timings = a["timings"].as_array().unwrap();
+    assert_eq!(timings.len(), 4);
+    // Quick Nordland has 32 training frames per environment: the first environment (2 epochs)
+    // must train; the kill above happened after 3 steps, so the resume had steps left to do.
+    assert!(timings[0]["steps"].as_u64().unwrap() >= 3);
+}
+
+#[test]
+fn resume_of_a_finished_run_returns_its_result_and_bad_input_is_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = viper()
+        .args(["train", "--resume"])
+        .arg(tmp.path().join("nothing"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("viper: error:") && err.contains("spec.json"),
+        "{err}"
+    );
+
+    let out = viper()
+        .args([
+            "train",
+            "--dataset",
+            "nordland",
+            "--method",
+            "vipr",
+            "--profile",
+            "quick",
+            "--root",
+        ])
+        .arg(tmp.path())
+        .arg("--out")
+        .arg(tmp.path().join("run"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("unknown method \"vipr\""), "{err}");
+}

@@ -1,0 +1,207 @@
+//! `cargo xtask bench-table` (Table I) and `cargo xtask ablation` (Table III): run the cells,
+//! then print the table as markdown and write markdown, LaTeX, CSV and JSON under `target/viper/`.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use clap::Args;
+use viper_runner::run::RunResult;
+
+use crate::cells::{self, Cell, Runner};
+use crate::table::{Row, Stat, Table};
+
+/// Options shared by the table tasks.
+#[derive(Args, Debug, Clone)]
+pub struct TableArgs {
+    /// Model profile: quick (smoke test), cpu (default benchmark) or paper (GPU sizes).
+    #[arg(long, default_value = "cpu")]
+    pub profile: String,
+    /// Real datasets root (holding robotcar/, nordland/, tartanair/); default: synthetic worlds.
+    #[arg(long)]
+    pub data_root: Option<PathBuf>,
+    /// Datasets (columns), in order.
+    #[arg(long, num_args = 1.., default_values_t = ["tartanair".to_string(), "nordland".to_string(), "robotcar".to_string()])]
+    pub datasets: Vec<String>,
+    /// Seeds per cell (0..N); with N > 1 the table shows mean ± std.
+    #[arg(long, default_value_t = 1)]
+    pub seeds: u64,
+    /// Parallel `viper train` processes.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// Only print the `viper train` command of every cell (for a cluster scheduler) and exit.
+    #[arg(long)]
+    pub print_commands: bool,
+    /// Only collect finished runs into the table (after running the cells elsewhere).
+    #[arg(long)]
+    pub collect: bool,
+}
+
+/// Table I rows: (aggregator label, aggregator, method label, method).
+pub const TABLE1: &[(&str, &str, &str, &str)] = &[
+    ("GeM", "gem", "Finetune", "finetune"),
+    ("GeM", "gem", "EWC", "ewc"),
+    ("GeM", "gem", "SI", "si"),
+    ("GeM", "gem", "AirLoop", "airloop"),
+    ("GeM", "gem", "InCloud", "incloud"),
+    ("GeM", "gem", "VIPeR", "viper"),
+    ("NetVLAD", "netvlad", "Finetune", "finetune"),
+    ("NetVLAD", "netvlad", "AirLoop", "airloop"),
+    ("NetVLAD", "netvlad", "InCloud", "incloud"),
+    ("NetVLAD", "netvlad", "VIPeR", "viper"),
+];
+
+/// Table III rows (ablation, GeM).
+pub const TABLE3: &[(&str, &str, &str, &str)] = &[
+    ("Mining", "gem", "Random", "viper-random"),
+    ("Mining", "gem", "Hard-5", "viper-hard5"),
+    ("Mining", "gem", "Hard-10", "viper-hard10"),
+    ("Mining", "gem", "Smart", "viper-smart"),
+    ("Mining", "gem", "Adaptive (VIPeR)", "viper"),
+    ("Memory", "gem", "Naive queue", "viper-naive-queue"),
+    ("Memory", "gem", "Multi-stage (VIPeR)", "viper"),
+    ("Distillation", "gem", "RKD", "viper-rkd"),
+    ("Distillation", "gem", "AKD", "viper-akd"),
+    ("Distillation", "gem", "PKD (VIPeR)", "viper"),
+];
+
+fn display_name(dataset: &str) -> String {
+    match dataset {
+        "tartanair" => "TartanAir".into(),
+        "nordland" => "Nordland".into(),
+        "robotcar" => "RobotCar".into(),
+        other => other.into(),
+    }
+}
+
+/// Builds the table from results: `results[(row, dataset)]` holds one result per seed.
+pub fn build_table(
+    title: &str,
+    rows: &[(&str, &str, &str, &str)],
+    datasets: &[String],
+    results: &dyn Fn(usize, usize) -> Vec<RunResult>,
+) -> Table {
+    let metrics = ["AP", "BWT", "FWT"];
+    let rows = rows
+        .iter()
+        .enumerate()
+        .map(|(r, (group, _, label, _))| {
+            let mut cells = Vec::new();
+            for d in 0..datasets.len() {
+                let runs = results(r, d);
+                let ap: Vec<f64> = runs.iter().map(|x| x.metrics.ap).collect();
+                let bwt: Vec<f64> = runs.iter().filter_map(|x| x.metrics.bwt).collect();
+                let fwt: Vec<f64> = runs.iter().filter_map(|x| x.metrics.fwt).collect();
+                cells.extend([Stat::of(&ap), Stat::of(&bwt), Stat::of(&fwt)]);
+            }
+            Row {
+                group: group.to_string(),
+                label: label.to_string(),
+                cells,
+            }
+        })
+        .collect();
+    Table {
+        title: title.to_string(),
+        datasets: datasets.iter().map(|d| display_name(d)).collect(),
+        metrics: metrics.iter().map(|m| m.to_string()).collect(),
+        rows,
+    }
+}
+
+/// Writes `<stem>.md`, `.tex`, `.csv`, `.json` under `target/viper/` (atomically).
+pub fn write_outputs(table: &Table, stem: &str) -> anyhow::Result<()> {
+    let dir = cells::output_dir();
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let json = serde_json::to_string_pretty(table)? + "\n";
+    for (ext, text) in [
+        ("md", table.markdown()),
+        ("tex", table.latex()),
+        ("csv", table.csv()),
+        ("json", json),
+    ] {
+        let path = dir.join(format!("{stem}.{ext}"));
+        viper_runner::atomic::write_bytes(&path, text.as_bytes())?;
+    }
+    eprintln!("wrote {}/{stem}.{{md,tex,csv,json}}", dir.display());
+    Ok(())
+}
+
+/// Runs (or collects) the cells of `rows` × datasets × seeds and renders the table.
+pub fn run_table(
+    args: &TableArgs,
+    title: &str,
+    rows: &[(&str, &str, &str, &str)],
+    stem: &str,
+) -> anyhow::Result<Table> {
+    if args.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    let workspace = cells::workspace_root();
+    let viper = if args.collect {
+        workspace.join("target/release/viper")
+    } else {
+        cells::build_viper(&workspace)?
+    };
+    let data_root = match &args.data_root {
+        Some(d) => d.clone(),
+        None if args.collect => cells::output_dir().join("worlds").join(&args.profile),
+        None => cells::ensure_worlds(&viper, &args.profile)?,
+    };
+    let runner = Runner {
+        viper,
+        data_root,
+        profile: args.profile.clone(),
+        jobs: args.jobs,
+    };
+    let mut cells = Vec::new();
+    // Deduplicate: Table III lists VIPeR in several blocks; it runs once.
+    let mut index = std::collections::HashMap::new();
+    for (_, agg, _, method) in rows {
+        for d in &args.datasets {
+            for seed in 0..args.seeds {
+                let key = (d.clone(), method.to_string(), agg.to_string(), seed);
+                index.entry(key).or_insert_with(|| {
+                    cells.push(Cell {
+                        dataset: d.clone(),
+                        method: method.to_string(),
+                        aggregator: agg.to_string(),
+                        seed,
+                    });
+                    cells.len() - 1
+                });
+            }
+        }
+    }
+    if args.print_commands {
+        for cell in &cells {
+            println!("{:?}", runner.command(cell)?);
+        }
+        return Ok(build_table(title, &[], &args.datasets, &|_, _| Vec::new()));
+    }
+    let results: Vec<Option<RunResult>> = if args.collect {
+        cells
+            .iter()
+            .map(|c| runner.finished(c).ok().flatten())
+            .collect()
+    } else {
+        runner.run_all(&cells)?.into_iter().map(Some).collect()
+    };
+    let lookup = |r: usize, d: usize| -> Vec<RunResult> {
+        let (_, agg, _, method) = rows[r];
+        (0..args.seeds)
+            .filter_map(|seed| {
+                let key = (
+                    args.datasets[d].clone(),
+                    method.to_string(),
+                    agg.to_string(),
+                    seed,
+                );
+                results[index[&key]].clone()
+            })
+            .collect()
+    };
+    let table = build_table(title, rows, &args.datasets, &lookup);
+    println!("{}", table.markdown());
+    write_outputs(&table, stem)?;
+    Ok(table)
+}

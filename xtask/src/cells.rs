@@ -1,0 +1,253 @@
+//! Cells of a results table: one `viper train` run each (dataset × method × aggregator × seed),
+//! run as subprocesses, `--jobs` at a time, and reused when a finished run with the same config
+//! hash exists. Run directories: `target/viper/runs/<profile>/<dataset>/<method>-<agg>-s<seed>-<hash8>`.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use viper_runner::run::{RunDir, RunResult, RunSpec};
+
+/// One table cell.
+#[derive(Debug, Clone)]
+pub struct Cell {
+    /// Dataset spec name.
+    pub dataset: String,
+    /// Method name (built-in).
+    pub method: String,
+    /// `gem` or `netvlad`.
+    pub aggregator: String,
+    /// Seed.
+    pub seed: u64,
+}
+
+/// Where and how cells run.
+pub struct Runner {
+    /// The `viper` binary.
+    pub viper: PathBuf,
+    /// Dataset root (holding robotcar/, nordland/, tartanair/).
+    pub data_root: PathBuf,
+    /// Model profile.
+    pub profile: String,
+    /// Parallel processes.
+    pub jobs: usize,
+}
+
+/// The workspace root (xtask's manifest dir is `<root>/xtask`).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("xtask lives in the workspace")
+        .to_path_buf()
+}
+
+/// `target/viper` under the workspace.
+pub fn output_dir() -> PathBuf {
+    workspace_root().join("target").join("viper")
+}
+
+/// Builds the `viper` binary in release mode and returns its path.
+pub fn build_viper(workspace: &Path) -> anyhow::Result<PathBuf> {
+    eprintln!("building viper (release)…");
+    let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+        .args([
+            "build",
+            "--release",
+            "--quiet",
+            "-p",
+            "viper-runner",
+            "--bin",
+            "viper",
+        ])
+        .current_dir(workspace)
+        .status()
+        .context("running cargo build")?;
+    if !status.success() {
+        bail!("cargo build of the viper binary failed");
+    }
+    Ok(workspace.join("target").join("release").join("viper"))
+}
+
+/// Generates the synthetic worlds of a profile once (`viper synth`), cached under
+/// `target/viper/worlds/<profile>`; returns the data root.
+pub fn ensure_worlds(viper: &Path, profile: &str) -> anyhow::Result<PathBuf> {
+    let dir = output_dir().join("worlds").join(profile);
+    let complete = ["robotcar", "nordland", "tartanair"]
+        .iter()
+        .all(|d| dir.join(d).is_dir());
+    if complete {
+        return Ok(dir);
+    }
+    // The synth profiles: `quick` for the quick model profile, `default` otherwise.
+    let synth_profile = if profile == "quick" {
+        "quick"
+    } else {
+        "default"
+    };
+    eprintln!(
+        "generating the {synth_profile} synthetic worlds into {} (once)…",
+        dir.display()
+    );
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let status = Command::new(viper)
+        .args(["synth", "--profile", synth_profile, "--out"])
+        .arg(&dir)
+        .status()
+        .context("running viper synth")?;
+    if !status.success() {
+        bail!("viper synth failed");
+    }
+    Ok(dir)
+}
+
+impl Runner {
+    /// The run spec of a cell (what `viper train` will record).
+    pub fn spec(&self, cell: &Cell) -> anyhow::Result<RunSpec> {
+        Ok(RunSpec {
+            dataset: cell.dataset.clone(),
+            root: self.data_root.clone(),
+            method: viper_runner::method::builtin(&cell.method)?,
+            aggregator: cell.aggregator.clone(),
+            profile: self.profile.clone(),
+            seed: cell.seed,
+            checkpoint_every: 0,
+        })
+    }
+
+    /// The run directory of a cell.
+    pub fn run_dir(&self, cell: &Cell) -> anyhow::Result<PathBuf> {
+        let hash = self.spec(cell)?.hash();
+        Ok(output_dir()
+            .join("runs")
+            .join(&self.profile)
+            .join(&cell.dataset)
+            .join(format!(
+                "{}-{}-s{}-{}",
+                cell.method,
+                cell.aggregator,
+                cell.seed,
+                &hash[..8]
+            )))
+    }
+
+    /// The finished result of a cell, if its run directory holds one with the same hash.
+    pub fn finished(&self, cell: &Cell) -> anyhow::Result<Option<RunResult>> {
+        let dir = RunDir::new(self.run_dir(cell)?);
+        if !dir.result().exists() {
+            return Ok(None);
+        }
+        let result = dir.read_result()?;
+        Ok((result.spec_hash == self.spec(cell)?.hash()).then_some(result))
+    }
+
+    /// The command line that runs (or resumes) a cell: what a cluster job would execute.
+    pub fn command(&self, cell: &Cell) -> anyhow::Result<Command> {
+        let dir = self.run_dir(cell)?;
+        let mut cmd = Command::new(&self.viper);
+        cmd.arg("train");
+        if RunDir::new(&dir).spec().exists() {
+            cmd.arg("--resume").arg(&dir);
+        } else {
+            cmd.args(["--dataset", &cell.dataset, "--method", &cell.method])
+                .args(["--aggregator", &cell.aggregator, "--profile", &self.profile])
+                .args(["--seed", &cell.seed.to_string()])
+                .arg("--root")
+                .arg(&self.data_root)
+                .arg("--out")
+                .arg(&dir);
+        }
+        let cache = output_dir()
+            .join("cache")
+            .join(&self.profile)
+            .join(&cell.dataset);
+        if !RunDir::new(&dir).spec().exists() {
+            cmd.arg("--cache-dir").arg(cache);
+        }
+        cmd.arg("--quiet");
+        Ok(cmd)
+    }
+
+    /// Runs every cell without a finished result, `jobs` at a time, and returns all results
+    /// in the order of `cells`.
+    pub fn run_all(&self, cells: &[Cell]) -> anyhow::Result<Vec<RunResult>> {
+        let todo: VecDeque<usize> = (0..cells.len())
+            .filter(|&i| matches!(self.finished(&cells[i]), Ok(None) | Err(_)))
+            .collect();
+        let reused = cells.len() - todo.len();
+        if reused > 0 {
+            eprintln!("reusing {reused} finished run(s) with matching config hashes");
+        }
+        let total = todo.len();
+        let queue = Mutex::new(todo);
+        let failures = Mutex::new(Vec::<String>::new());
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        let start = Instant::now();
+        std::thread::scope(|scope| {
+            for _ in 0..self.jobs.max(1) {
+                scope.spawn(|| loop {
+                    let Some(i) = queue.lock().expect("queue lock").pop_front() else { break };
+                    let cell = &cells[i];
+                    let t0 = Instant::now();
+                    let outcome = self.run_one(cell);
+                    let n = done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
+                    match outcome {
+                        Ok(r) => eprintln!(
+                            "[{n}/{total}] {:<10} {:<18} {:<8} seed {}: AP {:.3} ({:.1} s, total {:.0} s)",
+                            cell.dataset, cell.method, cell.aggregator, cell.seed, r.metrics.ap,
+                            t0.elapsed().as_secs_f64(), start.elapsed().as_secs_f64()
+                        ),
+                        Err(e) => {
+                            let msg = format!("{} {} {} seed {}: {e:#}", cell.dataset, cell.method, cell.aggregator, cell.seed);
+                            eprintln!("[{n}/{total}] FAILED {msg}");
+                            failures.lock().expect("failure lock").push(msg);
+                        }
+                    }
+                });
+            }
+        });
+        let failures = failures.into_inner().expect("failure lock");
+        if !failures.is_empty() {
+            bail!(
+                "{} run(s) failed:\n  {}",
+                failures.len(),
+                failures.join("\n  ")
+            );
+        }
+        cells
+            .iter()
+            .map(|c| {
+                self.finished(c)?
+                    .with_context(|| format!("no result for {c:?}"))
+            })
+            .collect()
+    }
+
+    fn run_one(&self, cell: &Cell) -> anyhow::Result<RunResult> {
+        let dir = self.run_dir(cell)?;
+        std::fs::create_dir_all(dir.parent().expect("run dirs have a parent"))?;
+        let out = self
+            .command(cell)?
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .output()
+            .context("starting viper train")?;
+        if !out.status.success() {
+            let err = String::from_utf8_lossy(&out.stderr);
+            let last = err
+                .lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("(no message)");
+            bail!("{last}");
+        }
+        self.finished(cell)?.with_context(|| {
+            format!(
+                "viper train finished but {} has no matching result.json",
+                dir.display()
+            )
+        })
+    }
+}
