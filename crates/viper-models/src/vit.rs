@@ -281,12 +281,12 @@ impl DinoVit {
 
 /// PyTorch `interpolate(mode="bicubic", align_corners=False, scale_factor=(n+0.1)/m)` from
 /// m samples to n as an n×m matrix (row i holds the weights of output i).
-pub fn bicubic_matrix(n: usize, m: usize) -> Vec<f32> {
+pub fn bicubic_matrix(n: usize, m: usize) -> Vec<f64> {
     const A: f64 = -0.75;
     let cc1 = |x: f64| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
     let cc2 = |x: f64| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
     let scale = m as f64 / (n as f64 + INTERPOLATE_OFFSET);
-    let mut out = vec![0f32; n * m];
+    let mut out = vec![0f64; n * m];
     for i in 0..n {
         let src = scale * (i as f64 + 0.5) - 0.5;
         let x0 = src.floor();
@@ -294,7 +294,7 @@ pub fn bicubic_matrix(n: usize, m: usize) -> Vec<f32> {
         let w = [cc2(t + 1.0), cc1(t), cc1(1.0 - t), cc2(2.0 - t)];
         for (j, wj) in w.iter().enumerate() {
             let idx = (x0 as i64 - 1 + j as i64).clamp(0, m as i64 - 1) as usize;
-            out[i * m + idx] += *wj as f32;
+            out[i * m + idx] += *wj;
         }
     }
     out
@@ -309,7 +309,7 @@ mod tests {
         // every row is a partition of unity (the cubic kernel's four weights sum to 1)
         let m = bicubic_matrix(5, 7);
         for r in m.chunks(7) {
-            assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+            assert!((r.iter().sum::<f64>() - 1.0).abs() < 1e-12);
         }
         // golden values: torch 2.15 F.interpolate of a 12×12 grid whose value is the column j
         // (resp. j²), scale_factor = ((5+0.1)/12, (6+0.1)/12), bicubic, align_corners=False
@@ -319,8 +319,8 @@ mod tests {
         ];
         let w = bicubic_matrix(6, 12);
         for i in 0..6 {
-            let ramp: f64 = (0..12).map(|j| w[i * 12 + j] as f64 * j as f64).sum();
-            let square: f64 = (0..12).map(|j| w[i * 12 + j] as f64 * (j * j) as f64).sum();
+            let ramp: f64 = (0..12).map(|j| w[i * 12 + j] * j as f64).sum();
+            let square: f64 = (0..12).map(|j| w[i * 12 + j] * (j * j) as f64).sum();
             assert!((ramp - torch_ramp[i]).abs() < 1e-4, "row {i}: {ramp}");
             assert!((square - torch_square[i]).abs() < 1e-3, "row {i}: {square}");
         }
