@@ -9,9 +9,9 @@ use candle_core::WithDType;
 use rayon::prelude::*;
 
 /// Target number of elements of one im2col tile (1 MiB of f32: about L2 size on Zen 4).
-const TILE_ELEMS: usize = 1 << 18;
+const TILE_ELEMS: usize = 1 << 19;
 /// Lower bound on the pixels in a tile, so the GEMM's `n` stays large enough to be efficient.
-const MIN_TILE_PIXELS: usize = 512;
+const MIN_TILE_PIXELS: usize = 1024;
 
 /// Shape of one convolution (dilation 1, one group).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
