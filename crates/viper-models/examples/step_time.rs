@@ -1,7 +1,8 @@
 //! Time one forward and one forward+backward pass of a profile, to size profiles.
 //!
 //! `cargo run --release -p viper-models --example step_time -- PROFILE[,PROFILE…] [BATCH…]`
-//! (profiles by name or TOML path; batches default to 12 and 28; aggregator gem and netvlad).
+//! (profiles by name or TOML path; batches default to 12 and 28; aggregators from
+//! `STEP_TIME_AGGREGATORS`, default `gem,netvlad`).
 
 use candle_core::{DType, Device, Tensor};
 use std::time::Instant;
@@ -20,7 +21,9 @@ fn main() -> anyhow::Result<()> {
     };
     for name in profiles.split(',') {
         let p = ModelProfile::load(name)?;
-        for agg in [AggregatorKind::Gem, AggregatorKind::NetVlad] {
+        let aggs = std::env::var("STEP_TIME_AGGREGATORS").unwrap_or_else(|_| "gem,netvlad".into());
+        for agg in aggs.split(',') {
+            let agg: AggregatorKind = agg.parse().map_err(anyhow::Error::msg)?;
             let m = Model::new(&p, agg, 0, DType::F32, &Device::Cpu)?;
             for &b in &batches {
                 let x = Tensor::rand(

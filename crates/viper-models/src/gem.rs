@@ -87,4 +87,49 @@ mod tests {
         assert!((g[0] - 4.5f64.cbrt()).abs() < 1e-12, "{g:?}");
         assert!((g[1] + 4f64.cbrt()).abs() < 1e-12, "{g:?}");
     }
+
+    #[test]
+    fn learnable_gem_is_the_power_mean_with_p_and_clamps_at_eps() {
+        use crate::store::ParamStore;
+        let store = ParamStore::new(0);
+        let h = GemHead::new(
+            store.var_builder(candle_core::DType::F64, &Device::Cpu),
+            2,
+            3,
+            2,
+            true,
+        )
+        .unwrap();
+        // p = 3 at init: positions (1, 2) → (4.5)^{1/3}; (-2 → clamped to 1e-6, 0.5) → ((1e-18 + 0.125)/2)^{1/3}
+        let x = Tensor::new(&[[[1f64, -2.], [2., 0.5]]], &Device::Cpu).unwrap();
+        let g = h
+            .pool(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        assert!((g[0] - 4.5f64.cbrt()).abs() < 1e-12, "{g:?}");
+        assert!(
+            (g[1] - ((1e-18 + 0.125) / 2.0f64).cbrt()).abs() < 1e-12,
+            "{g:?}"
+        );
+        // p = 1: the plain mean of the clamped values
+        store
+            .get("p")
+            .unwrap()
+            .set(&Tensor::new(&[1f64], &Device::Cpu).unwrap())
+            .unwrap();
+        let g = h
+            .pool(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        assert!(
+            (g[0] - 1.5).abs() < 1e-12 && (g[1] - (1e-6 + 0.5) / 2.0).abs() < 1e-12,
+            "{g:?}"
+        );
+    }
 }

@@ -1,6 +1,6 @@
 //! The convolutional primitives of the CNN backbone, in one place.
 //!
-//! Every conv / pool / bias+ReLU of VGG goes through these three functions so that a faster
+//! Every conv / pool / bias+ReLU of VGG goes through these functions so that a faster
 //! implementation (the custom CPU kernels of `viper-kernels`) can be swapped in here without
 //! touching the models. Each must stay differentiable with a *correct* gradient: candle
 //! 0.11.1's own `max_pool2d` backward scales by 1/k², which is why [`max_pool2x2`] is built
@@ -18,6 +18,16 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
 pub fn bias_relu(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
     let c = bias.dim(0)?;
     x.broadcast_add(&bias.reshape((1, c, 1, 1))?)?.relu()
+}
+
+/// `relu(conv2d(x, weight, padding) + bias)`: one VGG layer, the unit a fused kernel replaces.
+pub fn conv_bias_relu(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    padding: usize,
+) -> Result<Tensor> {
+    bias_relu(&conv2d(x, weight, padding)?, bias)
 }
 
 /// 2×2 max-pool with stride 2 (floor mode: an odd last row/column is dropped, as PyTorch).

@@ -80,9 +80,7 @@ impl Vgg19Features {
         let mut x = x.clone();
         for layer in &self.layers {
             x = match layer {
-                Layer::ConvRelu { weight, bias } => {
-                    ops::bias_relu(&ops::conv2d(&x, weight, 1)?, bias)?
-                }
+                Layer::ConvRelu { weight, bias } => ops::conv_bias_relu(&x, weight, bias, 1)?,
                 Layer::Pool => ops::max_pool2x2(&x)?,
             };
         }
