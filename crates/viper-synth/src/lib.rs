@@ -20,6 +20,25 @@
 //! are true of the images. Appearance per environment ([`look`]) changes illumination, season and
 //! weather. Everything is deterministic from one seed; frames render in parallel (rayon), and
 //! each dataset is staged under a temporary name and renamed into place when complete.
+//!
+//! Profiles ([`SynthConfig::profile`]): `quick` (48 × 64 images, tens of frames per sequence,
+//! about a second) for tests and CI, and `default` (96 × 128, a few hundred frames per
+//! environment, tens of seconds on 2 cores) for the benchmark. Frame counts and sizes are
+//! config fields. The dataset specs `datasets-spec/synth-*.toml` open the trees with the real
+//! loaders.
+//!
+//! Self-check ([`revisits`], the `selfcheck` example): the fraction of test queries with a
+//! positive that is not a temporal neighbour (revisits), the appearance gap between
+//! environments, and the repeated facades (hard negatives).
+//!
+//! ```no_run
+//! use viper_synth::{generate, Profile, Selection, SynthConfig};
+//! let cfg = SynthConfig::profile(Profile::Quick, 0);
+//! for r in generate("/tmp/worlds".as_ref(), &cfg, Selection::ALL, true)? {
+//!     println!("{}: {} bytes in {:.1} s", r.name, r.bytes, r.seconds);
+//! }
+//! # anyhow::Ok(())
+//! ```
 #![warn(missing_docs)]
 
 pub mod camera;
