@@ -37,6 +37,64 @@ fn plane_frame(y: f64, yaw_deg: f64) -> CovisFrame {
     CovisFrame::new(depth, h, w, pose_to_extrinsic(&pose), k)
 }
 
+/// CPU time of the calling thread, from `/proc/thread-self/schedstat` (ns on CPU), if available.
+fn thread_cpu_seconds() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    Some(text.split_whitespace().next()?.parse::<f64>().ok()? * 1e-9)
+}
+
+/// CPU time of the whole process (all threads), from `/proc/self/stat` (clock ticks of 10 ms).
+fn process_cpu_seconds() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let after = text.rsplit_once(')')?.1;
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+/// On a shared machine wall time mostly measures the neighbours; projections per CPU-second of
+/// this process is the number that compares across runs. Printed once before criterion's groups.
+fn cpu_time_report(frames: &[CovisFrame], rule: &RelevanceRule, geometries: &[FrameGeometry]) {
+    let probes = frames[0].probe_count() as f64;
+    let (Some(t0), Some(p0)) = (thread_cpu_seconds(), process_cpu_seconds()) else {
+        return;
+    };
+    // Best of 40 windows of all frames against one destination: neighbours only ever slow a window.
+    let mut best = 0.0f64;
+    for window in 0..40 {
+        let start = thread_cpu_seconds().unwrap_or(t0);
+        let mut pairs = 0usize;
+        for _ in 0..20 {
+            for src in frames {
+                black_box(overlap(src, black_box(&frames[window % frames.len()])));
+            }
+            pairs += frames.len();
+        }
+        let spent = thread_cpu_seconds().unwrap_or(start) - start;
+        if spent > 0.0 {
+            best = best.max(pairs as f64 * probes / spent);
+        }
+    }
+    let p1 = process_cpu_seconds().unwrap_or(p0);
+    let mut matrices = 0usize;
+    let wall = std::time::Instant::now();
+    while wall.elapsed().as_secs_f64() < 3.0 {
+        black_box(rule.matrix(black_box(geometries), &|_| {}));
+        matrices += 1;
+    }
+    let wall_s = wall.elapsed().as_secs_f64();
+    let multi = process_cpu_seconds().unwrap_or(p1) - p1;
+    let n = geometries.len() as f64;
+    let projections = matrices as f64 * n * n * probes;
+    println!(
+        "sIoU CPU-time throughput: single thread {best:.3e} projections per CPU-second (best \
+         window); rayon matrix ({} threads) {:.3e} per CPU-second, {:.3e} per wall-second",
+        rayon::current_num_threads(),
+        projections / multi,
+        projections / wall_s,
+    );
+}
+
 fn bench(c: &mut Criterion) {
     let frames: Vec<CovisFrame> = (0..64)
         .map(|i| plane_frame((i % 8) as f64 * 0.5, (i / 8) as f64 * 5.0 - 20.0))
@@ -45,11 +103,11 @@ fn bench(c: &mut Criterion) {
 
     let mut single = c.benchmark_group("siou_single_thread");
     single.throughput(Throughput::Elements(probes * 64));
-    single.bench_function("one_source_vs_64", |b| {
+    single.bench_function("64_sources_vs_one", |b| {
         b.iter(|| {
             let mut acc = 0.0f32;
-            for dst in &frames {
-                acc += overlap(black_box(&frames[3]), dst).siou;
+            for src in &frames {
+                acc += overlap(src, black_box(&frames[3])).siou;
             }
             acc
         })
@@ -60,12 +118,13 @@ fn bench(c: &mut Criterion) {
     let rule = RelevanceRule::from_spec(&spec);
     let world: Arc<str> = Arc::from("bench");
     let geometries: Vec<FrameGeometry> = frames
-        .into_iter()
+        .iter()
         .map(|f| FrameGeometry::Covisibility {
             world: world.clone(),
-            frame: Arc::new(f),
+            frame: Arc::new(f.clone()),
         })
         .collect();
+    cpu_time_report(&frames, &rule, &geometries);
     let n = geometries.len() as u64;
     let mut matrix = c.benchmark_group("siou_matrix_rayon");
     matrix.throughput(Throughput::Elements(probes * n * n));

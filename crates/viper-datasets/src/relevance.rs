@@ -277,19 +277,30 @@ impl RelevanceRule {
         format!("{:?}", self.rule)
     }
 
-    /// Raw relevance matrix (row-major `N×N`, row = query) over `frames`, rows in parallel.
-    /// `progress` is called with the number of rows finished so far (from worker threads).
+    /// Raw relevance matrix (row-major `N×N`, row = query) over `frames`, in parallel.
+    /// Work is split by column (database frame): one worker projects every query's probes into
+    /// the same destination, whose depth plane then stays in cache (sIoU is bound by those
+    /// depth reads). `progress` is called with the number of columns finished so far.
     pub fn matrix(&self, frames: &[FrameGeometry], progress: &(dyn Fn(usize) + Sync)) -> Vec<f32> {
         let n = frames.len();
         let done = std::sync::atomic::AtomicUsize::new(0);
+        let mut columns = vec![0.0f32; n * n];
+        columns
+            .par_chunks_mut(n.max(1))
+            .enumerate()
+            .for_each(|(c, column)| {
+                for (r, value) in column.iter_mut().enumerate() {
+                    *value = self.relevance(&frames[r], &frames[c]);
+                }
+                progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
+            });
         let mut out = vec![0.0f32; n * n];
         out.par_chunks_mut(n.max(1))
             .enumerate()
             .for_each(|(r, row)| {
                 for (c, value) in row.iter_mut().enumerate() {
-                    *value = self.relevance(&frames[r], &frames[c]);
+                    *value = columns[c * n + r];
                 }
-                progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
             });
         out
     }

@@ -40,7 +40,8 @@ const OCCLUSION_EPS: f32 = 0.01;
 pub struct CovisFrame {
     height: usize,
     width: usize,
-    depth: Vec<f32>,
+    /// Depth with a one-pixel zero border, `(H+2)×(W+2)`: zero padding without bounds tests.
+    bordered: Vec<f32>,
     /// `K·[R | t]`: world point → homogeneous pixel.
     projection: [[f32; 4]; 3],
     probe_x: Vec<f32>,
@@ -125,10 +126,17 @@ impl CovisFrame {
                 *out = (0..3).map(|m| krow[m] * r[m][col]).sum();
             }
         }
+        let mut bordered = vec![0.0f32; (height + 2) * (width + 2)];
+        for (row, out) in depth
+            .chunks(width)
+            .zip(bordered.chunks_mut(width + 2).skip(1))
+        {
+            out[1..=width].copy_from_slice(row);
+        }
         CovisFrame {
             height,
             width,
-            depth,
+            bordered,
             projection,
             probe_x,
             probe_y,
@@ -152,45 +160,120 @@ impl CovisFrame {
     }
 }
 
+/// Round half to even of `0 ≤ t < 2²³` with the FPU's default rounding (adding and removing 2²³
+/// leaves no fraction bits), equal to `t.round_ties_even()` but with no libm call on baseline x86.
+#[inline]
+fn round_half_even_small(t: f32) -> f32 {
+    const SHIFT: f32 = 8_388_608.0; // 2^23
+    (t + SHIFT) - SHIFT
+}
+
+/// Probes projected per block in the vectorisable first pass of [`overlap`].
+const BLOCK: usize = 64;
+
+/// Per-block scratch of [`overlap`]: every pass is a straight loop over these arrays.
+struct Scratch {
+    u: [f32; BLOCK],
+    v: [f32; BLOCK],
+    z: [f32; BLOCK],
+    inside: [bool; BLOCK],
+    tap: [u32; BLOCK],
+    wx: [f32; BLOCK],
+    wy: [f32; BLOCK],
+    depth: [f32; BLOCK],
+    cell: [u32; BLOCK],
+}
+
 /// Steps 4–10: the overlap of `src`'s probes seen from `dst`.
+///
+/// The arithmetic follows kornia as AirLoop calls it: `u = a · (1/c)` (`convert_points_from_
+/// homogeneous`) and `xₙ = (2/(W−1)) · u − 1` (`normalize_pixel_coordinates`). Work goes in
+/// blocks of probes through short loops that the compiler vectorises (projection and image test;
+/// bilinear weights; occlusion and coverage cell), with only the compaction of the probes inside
+/// the image, the four depth loads and the coverage bits left scalar.
 pub fn overlap(src: &CovisFrame, dst: &CovisFrame) -> Overlap {
     let p = &dst.projection;
-    let (h, w) = (dst.height, dst.width);
-    let (wm1, hm1) = ((w - 1) as f32, (h - 1) as f32);
+    let stride = dst.width + 2;
+    let sx = 2.0 / (dst.width - 1) as f32;
+    let sy = 2.0 / (dst.height - 1) as f32;
+    let depth = &dst.bordered;
     let mut valid = 0usize;
-    let mut cells = [0u64; 3]; // 192 coverage bits
-    for ((&x, &y), &z) in src.probe_x.iter().zip(&src.probe_y).zip(&src.probe_z) {
-        // Step 4.
-        let a = p[0][0] * x + p[0][1] * y + p[0][2] * z + p[0][3];
-        let b = p[1][0] * x + p[1][1] * y + p[1][2] * z + p[1][3];
-        let c = p[2][0] * x + p[2][1] * y + p[2][2] * z + p[2][3];
-        let (u, v) = if c.abs() > 1e-8 {
-            (a / c, b / c)
-        } else {
-            (a, b)
-        };
-        // Step 5.
-        let xn = 2.0 * u / wm1 - 1.0;
-        let yn = 2.0 * v / hm1 - 1.0;
-        // Step 7, written as "valid" so NaN coordinates are invalid.
-        if !(c >= 0.0 && xn.abs() <= 1.0 && yn.abs() <= 1.0) {
-            continue;
+    let mut cells = [0u64; 4]; // 192 coverage bits; word 3 collects occluded probes (not counted)
+    let mut s = Scratch {
+        u: [0.0; BLOCK],
+        v: [0.0; BLOCK],
+        z: [0.0; BLOCK],
+        inside: [false; BLOCK],
+        tap: [0; BLOCK],
+        wx: [0.0; BLOCK],
+        wy: [0.0; BLOCK],
+        depth: [0.0; BLOCK],
+        cell: [0; BLOCK],
+    };
+    let blocks = src
+        .probe_x
+        .chunks(BLOCK)
+        .zip(src.probe_y.chunks(BLOCK))
+        .zip(src.probe_z.chunks(BLOCK));
+    for ((bx, by), bz) in blocks {
+        let n = bx.len();
+        for i in 0..n {
+            let (x, y, z) = (bx[i], by[i], bz[i]);
+            // Step 4.
+            let a = p[0][0] * x + p[0][1] * y + p[0][2] * z + p[0][3];
+            let b = p[1][0] * x + p[1][1] * y + p[1][2] * z + p[1][3];
+            let c = p[2][0] * x + p[2][1] * y + p[2][2] * z + p[2][3];
+            let scale = if c.abs() > 1e-8 { 1.0 / c } else { 1.0 };
+            // Step 5.
+            let (u, v) = (a * scale, b * scale);
+            let (xn, yn) = (sx * u - 1.0, sy * v - 1.0);
+            s.u[i] = u;
+            s.v[i] = v;
+            s.z[i] = c;
+            // Step 7's z and image tests, written as "valid" so NaN is invalid.
+            s.inside[i] = (c >= 0.0) & (xn.abs() <= 1.0) & (yn.abs() <= 1.0);
         }
-        // Step 6: align_corners=True sample at (u, v).
-        let d2 = sample_zero_padded(&dst.depth, h, w, u, v);
-        let occluded = c > d2 + OCCLUSION_EPS;
-        if occluded || d2.is_nan() {
-            continue;
+        // Compact the probes inside the image to the front (in place, order kept).
+        let mut m = 0;
+        for i in 0..n {
+            s.u[m] = s.u[i];
+            s.v[m] = s.v[i];
+            s.z[m] = s.z[i];
+            m += s.inside[i] as usize;
         }
-        valid += 1;
-        // Step 9: half-to-even rounding, as torch.round.
-        let bx = ((xn + 1.0) * 7.5).round_ties_even() as usize;
-        let by = ((yn + 1.0) * 5.5).round_ties_even() as usize;
-        let cell = by.min(GRID_H - 1) * GRID_W + bx.min(GRID_W - 1);
-        cells[cell / 64] |= 1u64 << (cell % 64);
+        // Step 6: align_corners=True bilinear sample at (u, v), zero padding. Inside the image
+        // u ∈ [−ε, W−1+ε], so the four taps lie in the plane with its one-pixel zero border;
+        // floor(u) + 1 is the truncation of the positive u + 1.
+        for k in 0..m {
+            let (fu, fv) = (s.u[k] + 1.0, s.v[k] + 1.0);
+            let (cx, cy) = (fu as i32, fv as i32);
+            s.wx[k] = fu - cx as f32;
+            s.wy[k] = fv - cy as f32;
+            s.tap[k] = (cy as u32) * stride as u32 + cx as u32;
+        }
+        for k in 0..m {
+            let t = s.tap[k] as usize;
+            let (wx, wy) = (s.wx[k], s.wy[k]);
+            let (top, bottom) = (&depth[t..t + 2], &depth[t + stride..t + stride + 2]);
+            s.depth[k] = (top[0] * (1.0 - wx) + top[1] * wx) * (1.0 - wy)
+                + (bottom[0] * (1.0 - wx) + bottom[1] * wx) * wy;
+        }
+        // Step 7: occluded if z > d₂ + eps (a NaN depth never validates). Step 9: coverage cell
+        // with half-to-even rounding, as torch.round; occluded probes go to the spare word.
+        for k in 0..m {
+            let visible = s.z[k] <= s.depth[k] + OCCLUSION_EPS;
+            let bx = round_half_even_small((sx * s.u[k] - 1.0 + 1.0) * 7.5) as u32;
+            let by = round_half_even_small((sy * s.v[k] - 1.0 + 1.0) * 5.5) as u32;
+            let cell = by.min(GRID_H as u32 - 1) * GRID_W as u32 + bx.min(GRID_W as u32 - 1);
+            s.cell[k] = if visible { cell } else { 192 + cell % 64 };
+            valid += visible as usize;
+        }
+        for &cell in &s.cell[..m] {
+            cells[(cell / 64) as usize] |= 1u64 << (cell % 64);
+        }
     }
     let a_x = valid as f32 / src.probe_count() as f32;
-    let hit: u32 = cells.iter().map(|c| c.count_ones()).sum();
+    let hit: u32 = cells[..3].iter().map(|c| c.count_ones()).sum();
     let a_1 = hit as f32 / (GRID_W * GRID_H) as f32;
     let siou = a_x / (1.0 + a_x / a_1.max(1e-6) - a_x);
     Overlap { a_x, a_1, siou }
@@ -199,4 +282,28 @@ pub fn overlap(src: &CovisFrame, dst: &CovisFrame) -> Overlap {
 /// sIoU(src → dst): `src`'s probes projected into `dst` (row = query convention of evaluation).
 pub fn siou(src: &CovisFrame, dst: &CovisFrame) -> f32 {
     overlap(src, dst).siou
+}
+
+#[cfg(test)]
+mod tests {
+    use super::round_half_even_small;
+
+    #[test]
+    fn magic_rounding_is_half_to_even() {
+        for (t, r) in [
+            (0.5, 0.0),
+            (1.5, 2.0),
+            (2.5, 2.0),
+            (14.5, 14.0),
+            (7.49, 7.0),
+            (0.0, 0.0),
+        ] {
+            assert_eq!(round_half_even_small(t), r, "{t}");
+        }
+        let mut t = 0.0f32;
+        while t < 16.0 {
+            assert_eq!(round_half_even_small(t), t.round_ties_even(), "{t}");
+            t += 0.001;
+        }
+    }
 }
