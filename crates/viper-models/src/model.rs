@@ -201,9 +201,16 @@ impl Model {
 
     /// Local features B×N×C of NCHW images (N = positions of the feature map, row-major).
     pub fn local_features(&self, images: &Tensor) -> anyhow::Result<Tensor> {
-        let (_, ch, _, _) = images.dims4().context("images must be a B×3×H×W tensor")?;
+        let (_, ch, h, w) = images.dims4().context("images must be a B×3×H×W tensor")?;
         if ch != 3 {
             bail!("images must have 3 channels (RGB), got {ch}");
+        }
+        let min = match (&self.backbone, &self.profile.vit) {
+            (Backbone::Vit(_), Some(v)) => v.patch_size,
+            _ => 16,
+        };
+        if h < min || w < min {
+            bail!("images of {h}×{w} are too small for this backbone (at least {min}×{min})");
         }
         let images = images.to_dtype(self.dtype)?;
         let x = match &self.backbone {

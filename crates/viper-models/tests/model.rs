@@ -52,6 +52,25 @@ fn every_vgg_profile_gives_b_by_d_descriptors_and_its_feature_grid() {
 }
 
 #[test]
+fn bad_image_tensors_are_errors_not_panics() {
+    let p = ModelProfile::load("quick").unwrap();
+    let m = Model::new(&p, AggregatorKind::Gem, 0, DType::F32, &Device::Cpu).unwrap();
+    let e = m
+        .forward(&rand_tensor(&[1, 3, 8, 40], 1, DType::F32), Mode::Eval)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("8×40") && e.contains("16×16"), "{e}");
+    let e = m
+        .forward(&rand_tensor(&[1, 1, 32, 48], 1, DType::F32), Mode::Eval)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("3 channels"), "{e}");
+    assert!(m
+        .forward(&rand_tensor(&[3, 32, 48], 1, DType::F32), Mode::Eval)
+        .is_err());
+}
+
+#[test]
 fn parameter_shapes_follow_the_profile() {
     let p = ModelProfile::load("paper").unwrap();
     let m = Model::new(&p, AggregatorKind::Gem, 0, DType::F32, &Device::Cpu).unwrap();
