@@ -2,11 +2,20 @@
 //! profile model (VGG-19 at ¼ width + AirLoop GeM head, d = 256, 96×128 input), 28 images per
 //! step as VIPeR.
 //!
-//! `step/<term>`: forward, triplet loss, the term (its extra backward for RMAS/MAS, the teacher
-//! forward for distillation terms), backward, hooks, SGD. Measured in environment 1, where every
-//! term is active. `step/none` is the baseline; overhead = `step/<term>` − `step/none`.
-//! `term/<term>`: the term alone, forward + backward: distillation terms on a 28×256 leaf,
-//! EWC/SI's quadratic penalty over the model's parameters.
+//! On a shared CPU the difference of two whole-step timings is lost in the noise, so each term's
+//! added work is timed on its own, in environment 1 where every term is active:
+//!
+//! * `cpu/none`: the baseline step (forward, triplet loss, backward, SGD);
+//!   `cpu/teacher_forward`: the frozen model's forward that every distillation term needs.
+//! * `cpu/rmas`, `cpu/mas`: the importance backward through the network plus the penalty
+//!   forward and backward (the student forward is shared, untimed).
+//! * `wall/{pkd,rkd,akd,kd}`: the loss and its backward on the 28×256 descriptors (the
+//!   network backward is shared); a distillation method also pays `cpu/teacher_forward`.
+//! * `wall/{ewc,si}`: the penalty forward and backward plus the post-backward and post-step
+//!   hooks.
+//!
+//! The `cpu/*` figures are process CPU time (all threads), not wall time: on a shared machine
+//! they are the steady measure; divide by the thread count for an idle machine's wall time.
 //!
 //! `cargo bench -p viper-regularizers` (set `RAYON_NUM_THREADS` to pin the thread count).
 
@@ -37,14 +46,6 @@ fn methods() -> Vec<(&'static str, Vec<RegularizerConfig>)> {
         ("kd", vec![R::Kd(KdConfig::default())]),
         ("ewc", vec![R::Ewc(EwcConfig::default())]),
         ("si", vec![R::Si(SiConfig::default())]),
-        (
-            "viper(rmas+pkd)",
-            vec![R::Rmas(RmasConfig::default()), R::Pkd(PkdConfig::default())],
-        ),
-        (
-            "airloop(rmas+rkd)",
-            vec![R::Rmas(RmasConfig::default()), R::Rkd(RkdConfig::default())],
-        ),
     ]
 }
 
@@ -248,22 +249,69 @@ fn bench_steps(c: &mut Criterion) {
     let bench = Bench::new();
     let params: usize = bench.vars.iter().map(|(_, v)| v.elem_count()).sum();
     eprintln!(
-        "cpu profile: {} trainable tensors, {params} parameters, {IMAGES} images",
+        "stand-in cpu profile: {} trainable tensors, {params} parameters, {IMAGES} images of {HEIGHT}×{WIDTH}",
         bench.vars.len()
     );
-    let mut group = c.benchmark_group("step");
+    let mut group = c.benchmark_group("cpu");
     group
         .sample_size(10)
-        .warm_up_time(Duration::from_secs(2))
+        .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(20));
+    let mut none = bench.warmed(&[]);
+    group.bench_function("none", |b| {
+        b.iter_custom(|iters| {
+            let mut cpu = Duration::ZERO;
+            for _ in 0..iters {
+                let t0 = process_cpu_time();
+                bench.step(&mut none);
+                cpu += process_cpu_time() - t0;
+            }
+            cpu
+        })
+    });
+    // The frozen teacher's forward pass, which the trainer runs for every distillation term.
+    group.bench_function("teacher_forward", |b| {
+        b.iter_custom(|iters| {
+            let mut cpu = Duration::ZERO;
+            for _ in 0..iters {
+                let t0 = process_cpu_time();
+                black_box(bench.model.forward(&bench.images, true));
+                cpu += process_cpu_time() - t0;
+            }
+            cpu
+        })
+    });
     for (name, configs) in methods() {
+        if !matches!(name, "rmas" | "mas") {
+            continue;
+        }
         let mut reg = bench.warmed(&configs);
-        group.bench_function(name, |b| b.iter(|| bench.step(&mut reg)));
+        // Importance backward through the network + penalty forward and backward; the student
+        // forward that it differentiates is shared with the task loss (untimed).
+        group.bench_function(name, |b| {
+            b.iter_custom(|iters| {
+                let mut timed = Duration::ZERO;
+                for _ in 0..iters {
+                    let desc = bench.model.forward(&bench.images, false);
+                    let ctx = StepContext {
+                        descriptors: &desc,
+                        teacher_descriptors: None,
+                        vars: &bench.vars,
+                    };
+                    let t0 = process_cpu_time();
+                    let loss = reg.step_loss(&ctx).unwrap().unwrap();
+                    black_box(loss.backward().unwrap());
+                    timed += process_cpu_time() - t0;
+                }
+                timed
+            })
+        });
     }
     group.finish();
 }
 
-fn bench_terms(c: &mut Criterion) {
+/// Only the work a term adds to a step is timed; the shared forward/backward is not.
+fn bench_overhead(c: &mut Criterion) {
     let bench = Bench::new();
     let dev = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(3);
@@ -274,35 +322,71 @@ fn bench_terms(c: &mut Criterion) {
     )
     .unwrap();
     let teacher = Tensor::from_vec(uniform_values(IMAGES * 256), (IMAGES, 256), &dev).unwrap();
-    let mut group = c.benchmark_group("term");
-    group
-        .sample_size(20)
-        .warm_up_time(Duration::from_millis(500))
-        .measurement_time(Duration::from_secs(3));
-    // Distillation terms on a 28×256 leaf; EWC/SI = the quadratic penalty over the model's
-    // parameters (RMAS/MAS pay the same penalty plus their importance backward, which needs the
-    // network: see `step/rmas`).
-    for (name, configs) in methods() {
-        if !matches!(name, "pkd" | "rkd" | "akd" | "kd" | "ewc" | "si") {
-            continue;
+    // Gradients of the right shapes for the post-backward hooks, without a network backward.
+    let grads = {
+        let mut total = Tensor::zeros((), candle_core::DType::F32, &dev).unwrap();
+        for (_, v) in &bench.vars {
+            total = (total + (v.as_tensor() * 1e-3).unwrap().sum_all().unwrap()).unwrap();
         }
+        total.backward().unwrap()
+    };
+    let mut group = c.benchmark_group("wall");
+    group
+        .sample_size(10)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(5));
+    for (name, configs) in methods() {
         let mut reg = bench.warmed(&configs);
-        let distill = reg.needs_teacher();
-        group.bench_function(name, |b| {
-            b.iter(|| {
-                let desc = student.as_tensor().clone();
-                let ctx = StepContext {
-                    descriptors: &desc,
-                    teacher_descriptors: distill.then_some(&teacher),
-                    vars: &bench.vars,
-                };
-                let loss = reg.step_loss(&ctx).unwrap().unwrap();
-                black_box(loss.backward().unwrap());
-            })
-        });
+        match name {
+            // The loss and its backward on the descriptors (the network backward is shared);
+            // add `step/teacher_forward` for the whole cost.
+            "pkd" | "rkd" | "akd" | "kd" => group.bench_function(name, |b| {
+                b.iter(|| {
+                    let desc = student.as_tensor().clone();
+                    let ctx = StepContext {
+                        descriptors: &desc,
+                        teacher_descriptors: Some(&teacher),
+                        vars: &bench.vars,
+                    };
+                    let loss = reg.step_loss(&ctx).unwrap().unwrap();
+                    black_box(loss.backward().unwrap());
+                })
+            }),
+            // Penalty forward + backward over the parameters, then the post-backward and
+            // post-step hooks (EWC: g², SI: path integral).
+            "ewc" | "si" => group.bench_function(name, |b| {
+                b.iter(|| {
+                    let desc = student.as_tensor().clone();
+                    let ctx = StepContext {
+                        descriptors: &desc,
+                        teacher_descriptors: None,
+                        vars: &bench.vars,
+                    };
+                    let loss = reg.step_loss(&ctx).unwrap().unwrap();
+                    black_box(loss.backward().unwrap());
+                    reg.after_backward(&grads, &bench.vars).unwrap();
+                    reg.after_optimizer_step(&bench.vars).unwrap();
+                })
+            }),
+            _ => continue,
+        };
     }
     group.finish();
 }
 
-criterion_group!(benches, bench_steps, bench_terms);
+/// CPU time (user + system, all threads) of this process, from `/proc/self/stat` (Linux, 10 ms
+/// ticks). On a shared machine it is far steadier than wall time, which also counts the time
+/// other processes hold the cores.
+fn process_cpu_time() -> Duration {
+    let stat =
+        std::fs::read_to_string("/proc/self/stat").expect("this benchmark needs Linux /proc");
+    let after_name = &stat[stat.rfind(')').expect("malformed /proc/self/stat") + 1..];
+    let fields: Vec<&str> = after_name.split_whitespace().collect();
+    // Fields 14 (utime) and 15 (stime) of proc(5); index 0 here is field 3.
+    let ticks: u64 = fields[11].parse::<u64>().unwrap() + fields[12].parse::<u64>().unwrap();
+    const USER_HZ: u64 = 100;
+    Duration::from_millis(ticks * 1000 / USER_HZ)
+}
+
+criterion_group!(benches, bench_steps, bench_overhead);
 criterion_main!(benches);
