@@ -34,6 +34,17 @@ pub enum Format {
     Tartanair,
 }
 
+impl Format {
+    /// The spec's spelling: `robotcar`, `nordland` or `tartanair`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Format::Robotcar => "robotcar",
+            Format::Nordland => "nordland",
+            Format::Tartanair => "tartanair",
+        }
+    }
+}
+
 /// A whole dataset configuration. Unknown keys are rejected; optional keys have the defaults noted.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -267,11 +278,7 @@ impl DatasetSpec {
 
     /// Folder under the dataset root holding this dataset.
     pub fn subdir(&self) -> &str {
-        self.subdir.as_deref().unwrap_or(match self.format {
-            Format::Robotcar => "robotcar",
-            Format::Nordland => "nordland",
-            Format::Tartanair => "tartanair",
-        })
+        self.subdir.as_deref().unwrap_or(self.format.as_str())
     }
 
     /// Epochs per environment, in training order.

@@ -97,6 +97,10 @@ fn info_lists_environments_sequences_and_frames() {
     assert!(env_lines[0].starts_with("carwelding (4 epochs): train 2 frames, test 0 frames"));
     assert!(env_lines[2].starts_with("office2 (2 epochs): train 3 frames, test 2 frames"));
     assert!(text.contains("test  Easy/P004"), "{text}");
+    assert!(
+        text.starts_with("dataset tartanair (format tartanair, 5 environments)"),
+        "{text}"
+    );
 
     let out = viper(&[
         "dataset",

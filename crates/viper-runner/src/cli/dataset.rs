@@ -164,9 +164,9 @@ fn info(args: InfoArgs) -> anyhow::Result<()> {
     }
     writeln!(
         out,
-        "dataset {} (format {:?}, {} environments) at {}",
+        "dataset {} (format {}, {} environments) at {}",
         info.name,
-        info.format,
+        info.format.as_str(),
         info.environments.len(),
         info.root.display()
     )?;
