@@ -331,3 +331,53 @@ impl RelevanceRule {
         (pos, neg)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn adaptive_rule() -> RelevanceRule {
+        let mut spec = DatasetSpec::builtin("tartanair").expect("embedded spec");
+        spec.tartanair = Some(crate::spec::TartanairSpec {
+            train_cuts: TrainCuts::Adaptive,
+            ..Default::default()
+        });
+        RelevanceRule::from_spec(&spec)
+    }
+
+    #[test]
+    fn adaptive_cuts_use_linear_quantiles_of_the_non_zero_row() {
+        let rule = adaptive_rule();
+        // Non-zero values 0.2 … 1.0 (n = 5): q90 at position 0.9·4 = 3.6 → 0.8 + 0.6·0.2 = 0.92,
+        // clamped to 0.7; q10 at 0.4 → 0.2 + 0.4·0.2 = 0.28.
+        let row = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0];
+        let cuts = rule.train_cuts(&row).unwrap();
+        assert_eq!(cuts.positive, Cut::AtLeast(0.7));
+        let Cut::AtMost(neg) = cuts.negative else {
+            panic!("{cuts:?}")
+        };
+        assert!((neg - 0.28).abs() < 1e-6);
+        let pos: Vec<bool> = row.iter().map(|&r| cuts.is_positive(r)).collect();
+        let negs: Vec<bool> = row.iter().map(|&r| cuts.is_negative(r)).collect();
+        assert_eq!(pos, [false, false, false, false, true, true]);
+        assert_eq!(
+            negs,
+            [true, true, false, false, false, false],
+            "zeros are negatives"
+        );
+        // q90 of 0.1, 0.2, 0.3 is 0.28 (position 1.8), clamped up to 0.4; q10 = 0.12.
+        let low = rule.train_cuts(&[0.3, 0.0, 0.1, 0.2]).unwrap();
+        assert_eq!(low.positive, Cut::AtLeast(0.4));
+        assert!(matches!(low.negative, Cut::AtMost(v) if (v - 0.12).abs() < 1e-6));
+        // No overlap at all: no cut (AirLoop retries with other anchors).
+        assert_eq!(rule.train_cuts(&[0.0, 0.0]), None);
+    }
+
+    #[test]
+    fn fixed_cuts_are_strict() {
+        let spec = DatasetSpec::builtin("tartanair").expect("embedded spec");
+        let cuts = RelevanceRule::from_spec(&spec).train_cuts(&[]).unwrap();
+        assert!(!cuts.is_positive(0.7) && cuts.is_positive(0.7001));
+        assert!(!cuts.is_negative(0.1) && cuts.is_negative(0.0999));
+    }
+}
