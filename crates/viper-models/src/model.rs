@@ -106,8 +106,10 @@ pub struct Model {
 }
 
 /// Metadata keys written into saved models.
-const META_AGGREGATOR: &str = "viper.aggregator";
-const META_PROFILE: &str = "viper.profile";
+/// One metadata entry (safetensors serialises its metadata map in hash order, so a single
+/// key keeps saved files byte-identical for identical models): a JSON object with
+/// `aggregator` and `profile` (the profile TOML), keys sorted.
+const META_KEY: &str = "viper";
 
 impl Model {
     /// Build a model with seeded PyTorch-default initial values.
@@ -296,20 +298,21 @@ impl Model {
     /// Save every tensor (f32) with the aggregator and profile as metadata, atomically.
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
         let profile = toml::to_string(&self.profile).context("cannot encode the profile")?;
-        let meta = HashMap::from([
-            (
-                META_AGGREGATOR.to_string(),
-                self.aggregator.name().to_string(),
-            ),
-            (META_PROFILE.to_string(), profile),
+        let info = BTreeMap::from([
+            ("aggregator", self.aggregator.name().to_string()),
+            ("profile", profile),
         ]);
+        let meta = HashMap::from([(META_KEY.to_string(), serde_json::to_string(&info)?)]);
         write_atomic(path, &self.named_tensors(), meta)
     }
 
     /// Load a whole model saved by [`Self::save`]: every tensor must be present with its
     /// shape, and no other tensor may be in the file.
     pub fn load(&self, path: &Path) -> anyhow::Result<()> {
-        if let Some(agg) = read_metadata(path)?.get(META_AGGREGATOR) {
+        let info: Option<serde_json::Value> = read_metadata(path)?
+            .get(META_KEY)
+            .and_then(|v| serde_json::from_str(v).ok());
+        if let Some(agg) = info.as_ref().and_then(|v| v["aggregator"].as_str()) {
             if agg != self.aggregator.name() {
                 bail!(
                     "{}: saved with aggregator '{agg}', but the model uses '{}'",

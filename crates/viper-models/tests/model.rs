@@ -160,6 +160,12 @@ fn save_then_load_gives_identical_descriptors() {
         a.forward(&x, Mode::Train).unwrap(); // moves the BatchNorm running statistics
         let path = dir.path().join(format!("{}.safetensors", agg.name()));
         a.save(&path).unwrap();
+        let again = dir.path().join("again.safetensors");
+        a.save(&again).unwrap();
+        assert!(
+            std::fs::read(&path).unwrap() == std::fs::read(&again).unwrap(),
+            "saving is deterministic"
+        );
         let b = Model::new(&p, agg, 2, DType::F32, &Device::Cpu).unwrap();
         assert!(
             max_abs_diff(

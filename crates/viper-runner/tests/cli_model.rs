@@ -129,12 +129,10 @@ fn init_is_deterministic_and_describe_and_query_work_end_to_end() {
             s(w),
         ]));
     }
-    assert_eq!(
-        std::fs::read(&w1).unwrap(),
-        std::fs::read(&w2).unwrap(),
-        "same seed, same file"
-    );
-    assert_ne!(std::fs::read(&w1).unwrap(), std::fs::read(&w3).unwrap());
+    // compared as booleans: a failing assert_eq! would print megabytes
+    let bytes = |p: &PathBuf| std::fs::read(p).unwrap();
+    assert!(bytes(&w1) == bytes(&w2), "same seed, same file");
+    assert!(bytes(&w1) != bytes(&w3), "other seed, other file");
 
     let images = d.join("images");
     std::fs::create_dir(&images).unwrap();
