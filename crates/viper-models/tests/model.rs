@@ -484,3 +484,33 @@ fn anyloc_on_a_tiny_vit_fits_and_describes() {
     let norms: Vec<f32> = g.sqr().unwrap().sum(1).unwrap().to_vec1().unwrap();
     assert!(norms.iter().all(|n| (n - 1.0).abs() < 1e-5), "{norms:?}");
 }
+
+#[test]
+fn dinov2_vits14_profile_has_the_hub_checkpoint_shapes() {
+    let p = ModelProfile::load("dinov2-vits14").unwrap();
+    let m = Model::new(&p, AggregatorKind::NetVlad, 0, DType::F32, &Device::Cpu).unwrap();
+    let shapes: HashMap<String, Vec<usize>> = m
+        .named_tensors()
+        .into_iter()
+        .map(|(n, t)| (n, t.dims().to_vec()))
+        .collect();
+    // dinov2_vits14: D = 384, 518/14 = 37 → 1 + 37² = 1370 positions, MLP 4·384
+    assert_eq!(shapes["pos_embed"], vec![1, 1370, 384]);
+    assert_eq!(shapes["patch_embed.proj.weight"], vec![384, 3, 14, 14]);
+    assert_eq!(shapes["blocks.8.mlp.fc1.weight"], vec![1536, 384]);
+    // value facet of block 9: its qkv is built, its tail and later blocks are not
+    assert_eq!(shapes["blocks.9.attn.qkv.weight"], vec![1152, 384]);
+    assert!(
+        !shapes.contains_key("blocks.9.mlp.fc1.weight")
+            && !shapes.contains_key("blocks.10.norm1.weight")
+    );
+    // frozen backbone: only the aggregator trains
+    assert!(m
+        .trainable_vars()
+        .iter()
+        .all(|(n, _)| n.starts_with("aggregator.")));
+    // 112×154 → 8×11 = 88 tokens of width 384
+    let x = rand_tensor(&[1, 3, 112, 154], 1, DType::F32);
+    assert_eq!(m.local_features(&x).unwrap().dims(), &[1, 88, 384]);
+    assert_eq!(m.forward(&x, Mode::Eval).unwrap().dims(), &[1, 256]);
+}
