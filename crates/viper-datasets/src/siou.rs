@@ -192,6 +192,24 @@ struct Scratch {
 /// bilinear weights; occlusion and coverage cell), with only the compaction of the probes inside
 /// the image, the four depth loads and the coverage bits left scalar.
 pub fn overlap(src: &CovisFrame, dst: &CovisFrame) -> Overlap {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked on the line above.
+        return unsafe { overlap_avx2(src, dst) };
+    }
+    overlap_body(src, dst)
+}
+
+/// [`overlap`] compiled with 8-wide AVX2 vectors. IEEE add/mul/div round the same at any vector
+/// width and no FMA contraction is enabled, so results are bit-identical to the baseline build.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn overlap_avx2(src: &CovisFrame, dst: &CovisFrame) -> Overlap {
+    overlap_body(src, dst)
+}
+
+#[inline(always)]
+fn overlap_body(src: &CovisFrame, dst: &CovisFrame) -> Overlap {
     let p = &dst.projection;
     let stride = dst.width + 2;
     let sx = 2.0 / (dst.width - 1) as f32;
@@ -286,7 +304,41 @@ pub fn siou(src: &CovisFrame, dst: &CovisFrame) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::round_half_even_small;
+    use super::*;
+
+    #[test]
+    fn avx2_build_is_bit_identical_to_the_baseline() {
+        // A tilted, bumpy depth and a rotated, shifted second camera: many partial overlaps.
+        let (h, w) = (48, 64);
+        let depth: Vec<f32> = (0..h * w)
+            .map(|i| 5.0 + (i % w) as f32 * 0.05 + ((i / w) as f32 * 0.7).sin())
+            .collect();
+        let k = Intrinsics {
+            fx: 32.0,
+            fy: 32.0,
+            cx: 32.0,
+            cy: 24.0,
+        };
+        let eye = [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+        ];
+        let (s, c) = 0.3f32.sin_cos();
+        let turned = [[c, 0.0, -s, 0.4], [0.0, 1.0, 0.0, -0.2], [s, 0.0, c, 0.5]];
+        let a = CovisFrame::new(depth.clone(), h, w, eye, k);
+        let b = CovisFrame::new(depth, h, w, turned, k);
+        for (src, dst) in [(&a, &b), (&b, &a), (&a, &a)] {
+            let base = overlap_body(src, dst);
+            assert!(base.a_x > 0.0);
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: AVX2 support checked on the line above.
+                let fast = unsafe { overlap_avx2(src, dst) };
+                assert_eq!(fast, base);
+            }
+        }
+    }
 
     #[test]
     fn magic_rounding_is_half_to_even() {
