@@ -236,12 +236,12 @@ impl Dataset {
         size: [usize; 2],
     ) -> Result<crate::stream::BatchStream> {
         let environment = self.environment(env)?;
-        Ok(crate::stream::BatchStream::new(
+        crate::stream::BatchStream::new(
             environment.sequences(split),
             self.decoder(size),
             self.spec.batch_size,
             self.spec.drop_last_batch,
             2,
-        ))
+        )
     }
 }

@@ -5,7 +5,7 @@
 
 use crate::dataset::{served_len, Frame, Sequence};
 use crate::decode::FrameDecoder;
-use crate::error::Result;
+use crate::error::{DatasetError, Result};
 use rayon::prelude::*;
 use std::sync::mpsc::{sync_channel, Receiver};
 use std::thread::JoinHandle;
@@ -69,7 +69,7 @@ impl BatchStream {
         batch_size: usize,
         drop_last_batch: bool,
         prefetch: usize,
-    ) -> Self {
+    ) -> Result<Self> {
         let plan = plan_batches(sequences, batch_size.max(1), drop_last_batch);
         let total = plan.len();
         let (sender, receiver) = sync_channel(prefetch.max(1));
@@ -95,12 +95,12 @@ impl BatchStream {
                     }
                 }
             })
-            .expect("spawning the decode thread");
-        BatchStream {
+            .map_err(|e| DatasetError::Invalid(format!("cannot start the decode thread: {e}")))?;
+        Ok(BatchStream {
             receiver: Some(receiver),
             worker: Some(worker),
             total,
-        }
+        })
     }
 
     /// Number of batches the stream yields when nothing fails.

@@ -235,7 +235,7 @@ fn relevance(args: RelevanceArgs) -> anyhow::Result<()> {
     };
     let n = frames.len();
     let geometries = ds.geometries(&args.env, &frames)?;
-    let bar = progress(n, "relevance rows");
+    let bar = progress(n, "relevance");
     let matrix = ds
         .relevance_rule()
         .matrix(&geometries, &|done| bar.set_position(done as u64));
