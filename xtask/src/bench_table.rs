@@ -137,6 +137,7 @@ pub fn run_table(
         bail!("--seeds must be at least 1");
     }
     let workspace = cells::workspace_root();
+    let workspace_specs = workspace.join("datasets-spec");
     let viper = if args.collect {
         workspace.join("target/release/viper")
     } else {
@@ -146,6 +147,18 @@ pub fn run_table(
         Some(d) => d.clone(),
         None if args.collect => cells::output_dir().join("worlds").join(&args.profile),
         None => cells::ensure_worlds(&viper, &args.profile)?,
+    };
+    // The synthetic worlds come with their own specs (same rules, size limits scaled down).
+    let synthetic = args.data_root.is_none();
+    let spec_of = |d: &str| -> String {
+        if synthetic {
+            workspace_specs
+                .join(format!("synth-{d}.toml"))
+                .display()
+                .to_string()
+        } else {
+            d.to_string()
+        }
     };
     let runner = Runner {
         viper,
@@ -162,7 +175,8 @@ pub fn run_table(
                 let key = (d.clone(), method.to_string(), agg.to_string(), seed);
                 index.entry(key).or_insert_with(|| {
                     cells.push(Cell {
-                        dataset: d.clone(),
+                        name: d.clone(),
+                        dataset: spec_of(d),
                         method: method.to_string(),
                         aggregator: agg.to_string(),
                         seed,
@@ -174,7 +188,7 @@ pub fn run_table(
     }
     if args.print_commands {
         for cell in &cells {
-            println!("{:?}", runner.command(cell)?);
+            println!("{}", cells::shell_line(&runner.command(cell)?));
         }
         return Ok(build_table(title, &[], &args.datasets, &|_, _| Vec::new()));
     }

@@ -14,7 +14,9 @@ use viper_runner::run::{RunDir, RunResult, RunSpec};
 /// One table cell.
 #[derive(Debug, Clone)]
 pub struct Cell {
-    /// Dataset spec name.
+    /// Short dataset name (`nordland`): run directories, logs, tables.
+    pub name: String,
+    /// Dataset spec given to `viper train --dataset` (a built-in name or a spec file).
     pub dataset: String,
     /// Method name (built-in).
     pub method: String,
@@ -103,6 +105,25 @@ pub fn ensure_worlds(viper: &Path, profile: &str) -> anyhow::Result<PathBuf> {
     Ok(dir)
 }
 
+/// A command as one POSIX shell line (arguments single-quoted when needed).
+pub fn shell_line(cmd: &Command) -> String {
+    fn quote(s: &str) -> String {
+        let safe = !s.is_empty()
+            && s.chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@".contains(c));
+        if safe {
+            s.to_string()
+        } else {
+            format!("'{}'", s.replace('\'', "'\\''"))
+        }
+    }
+    std::iter::once(cmd.get_program())
+        .chain(cmd.get_args())
+        .map(|a| quote(&a.to_string_lossy()))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
 impl Runner {
     /// The run spec of a cell (what `viper train` will record).
     pub fn spec(&self, cell: &Cell) -> anyhow::Result<RunSpec> {
@@ -123,7 +144,7 @@ impl Runner {
         Ok(output_dir()
             .join("runs")
             .join(&self.profile)
-            .join(&cell.dataset)
+            .join(&cell.name)
             .join(format!(
                 "{}-{}-s{}-{}",
                 cell.method,
@@ -196,11 +217,11 @@ impl Runner {
                     match outcome {
                         Ok(r) => eprintln!(
                             "[{n}/{total}] {:<10} {:<18} {:<8} seed {}: AP {:.3} ({:.1} s, total {:.0} s)",
-                            cell.dataset, cell.method, cell.aggregator, cell.seed, r.metrics.ap,
+                            cell.name, cell.method, cell.aggregator, cell.seed, r.metrics.ap,
                             t0.elapsed().as_secs_f64(), start.elapsed().as_secs_f64()
                         ),
                         Err(e) => {
-                            let msg = format!("{} {} {} seed {}: {e:#}", cell.dataset, cell.method, cell.aggregator, cell.seed);
+                            let msg = format!("{} {} {} seed {}: {e:#}", cell.name, cell.method, cell.aggregator, cell.seed);
                             eprintln!("[{n}/{total}] FAILED {msg}");
                             failures.lock().expect("failure lock").push(msg);
                         }
@@ -249,5 +270,17 @@ impl Runner {
                 dir.display()
             )
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shell_line_quotes_only_what_needs_it() {
+        let mut cmd = Command::new("/bin/viper");
+        cmd.args(["train", "--out", "a b", "it's"]);
+        assert_eq!(shell_line(&cmd), "/bin/viper train --out 'a b' 'it'\\''s'");
     }
 }
