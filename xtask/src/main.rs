@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 mod bench_table;
 mod bench_train;
 mod cells;
+mod figures;
 mod table;
 
 #[derive(Parser)]
@@ -25,6 +26,8 @@ enum Task {
     BenchTable(bench_table::TableArgs),
     /// Table III: the ablation variants of VIPeR (mining, memory, distillation).
     Ablation(bench_table::TableArgs),
+    /// Figures from finished runs: evaluation-matrix heatmaps and Fig. 4 (PNG, plotters).
+    Figures(figures::FigureArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -33,8 +36,21 @@ fn main() -> anyhow::Result<()> {
             println!("xtask ready");
             Ok(())
         }
-        Task::BenchTable(args) => bench_table::run_table(&args, "Table I: R@100P continual metrics", bench_table::TABLE1, "table1").map(|_| ()),
-        Task::Ablation(args) => bench_table::run_table(&args, "Table III: ablation of VIPeR (GeM)", bench_table::TABLE3, "table3").map(|_| ()),
+        Task::BenchTable(args) => bench_table::run_table(
+            &args,
+            "Table I: R@100P continual metrics",
+            bench_table::TABLE1,
+            "table1",
+        )
+        .map(|_| ()),
+        Task::Ablation(args) => bench_table::run_table(
+            &args,
+            "Table III: ablation of VIPeR (GeM)",
+            bench_table::TABLE3,
+            "table3",
+        )
+        .map(|_| ()),
+        Task::Figures(args) => figures::run(args),
         Task::BenchTrain(args) => bench_train::run(args),
     }
 }
