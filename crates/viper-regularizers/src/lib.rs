@@ -20,6 +20,43 @@
 //! [`candle_core::Var`]s and the step's descriptors as a B×d tensor. Formulas and defaults follow
 //! `PROTOCOL.md` (Regularizers) and the AirLoop/VIPeR/InCloud code; each module documents its
 //! formula and where options select the other reading.
+//!
+//! ```
+//! use candle_core::{Device, Tensor, Var};
+//! use viper_regularizers::{Regularization, Regularizer, RegularizerConfig, StepContext};
+//!
+//! # fn main() -> anyhow::Result<()> {
+//! // VIPeR's terms: RMAS (λ1 = 100) + PKD (λ2 = 2), as a method config would list them.
+//! let configs: Vec<RegularizerConfig> = vec![
+//!     toml::from_str("kind = \"rmas\"\nweight = 100")?,
+//!     toml::from_str("kind = \"pkd\"\nweight = 2")?,
+//! ];
+//! let mut reg = Regularization::from_configs(&configs)?;
+//!
+//! // A toy "model": descriptors = X Wᵀ.
+//! let w = Var::from_tensor(&Tensor::new(&[[1f32, 0.5], [-0.5, 1.0]], &Device::Cpu)?)?;
+//! let vars = vec![("w".to_string(), w.clone())];
+//! let x = Tensor::new(&[[1f32, 2.0], [0.5, -1.0], [2.0, 0.0]], &Device::Cpu)?;
+//!
+//! for env in 0..2 {
+//!     reg.begin_environment(env, &vars)?;
+//!     let teacher = reg.needs_teacher().then(|| x.matmul(&w.as_tensor().t().unwrap()).unwrap().detach());
+//!     let descriptors = x.matmul(&w.as_tensor().t()?)?;
+//!     let ctx = StepContext { descriptors: &descriptors, teacher_descriptors: teacher.as_ref(), vars: &vars };
+//!     let task_loss = descriptors.sqr()?.mean_all()?;
+//!     let loss = match reg.step_loss(&ctx)? {
+//!         Some(r) => (task_loss + r)?,
+//!         None => task_loss, // nothing to regularize against in the first environment
+//!     };
+//!     let grads = loss.backward()?;
+//!     reg.after_backward(&grads, &vars)?;
+//!     // optimizer.step(&grads) goes here
+//!     reg.after_optimizer_step(&vars)?;
+//!     reg.end_environment(&vars)?;
+//! }
+//! # Ok(())
+//! # }
+//! ```
 #![warn(missing_docs)]
 
 mod anchor;
