@@ -81,7 +81,12 @@ pub fn build_table(
     results: &dyn Fn(usize, usize) -> Vec<RunResult>,
 ) -> Table {
     let metrics = ["AP", "BWT", "FWT"];
-    let rows = rows
+    let group_header = if rows.iter().all(|r| r.0 == "GeM" || r.0 == "NetVLAD") {
+        "Aggregator"
+    } else {
+        "Component"
+    };
+    let rows: Vec<Row> = rows
         .iter()
         .enumerate()
         .map(|(r, (group, _, label, _))| {
@@ -102,6 +107,7 @@ pub fn build_table(
         .collect();
     Table {
         title: title.to_string(),
+        group_header: group_header.into(),
         datasets: datasets.iter().map(|d| display_name(d)).collect(),
         metrics: metrics.iter().map(|m| m.to_string()).collect(),
         rows,

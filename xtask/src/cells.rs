@@ -183,7 +183,7 @@ impl Runner {
         let cache = output_dir()
             .join("cache")
             .join(&self.profile)
-            .join(&cell.dataset);
+            .join(&cell.name);
         if !RunDir::new(&dir).spec().exists() {
             cmd.arg("--cache-dir").arg(cache);
         }

@@ -64,6 +64,8 @@ pub struct Row {
 pub struct Table {
     /// Caption.
     pub title: String,
+    /// Header of the first column (the row groups: "Aggregator" in Table I).
+    pub group_header: String,
     /// Column groups.
     pub datasets: Vec<String>,
     /// Columns within each group.
@@ -104,7 +106,7 @@ impl Table {
     /// GitHub markdown; the best value of each column (per group) in bold.
     pub fn markdown(&self) -> String {
         let ranks = ranks(self);
-        let mut s = format!("**{}**\n\n| Aggregator | Method |", self.title);
+        let mut s = format!("**{}**\n\n| {} | Method |", self.title, self.group_header);
         for d in &self.datasets {
             for m in &self.metrics {
                 s += &format!(" {d} {m} |");
@@ -146,7 +148,7 @@ impl Table {
                 latex_escape(d)
             );
         }
-        s += " \\\\\n Aggregator & Method";
+        s += &format!(" \\\\\n {} & Method", latex_escape(&self.group_header));
         for _ in &self.datasets {
             for m in &self.metrics {
                 s += &format!(" & {}", latex_escape(m));
@@ -223,6 +225,7 @@ mod tests {
     fn sample() -> Table {
         Table {
             title: "Table I".into(),
+            group_header: "Aggregator".into(),
             datasets: vec!["Nordland".into()],
             metrics: vec!["AP".into(), "BWT".into()],
             rows: vec![
