@@ -175,3 +175,41 @@ fn resume_of_a_finished_run_returns_its_result_and_bad_input_is_a_clear_error() 
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("unknown method \"vipr\""), "{err}");
 }
+
+#[test]
+fn a_diverging_run_stops_with_a_clear_error_and_keeps_a_finite_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (root, spec) = fixture(dir);
+    // lr = 1e30 blows the weights up on the first step.
+    let method =
+        include_str!("../../../configs/methods/finetune.toml").replace("lr = 0.002", "lr = 1.0e30");
+    std::fs::write(dir.join("method.toml"), method).unwrap();
+    let run = dir.join("run");
+    let out = train(dir, &root, &spec, &run).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("viper: error:") && (err.contains("not finite") || err.contains("non-finite")),
+        "{err}"
+    );
+    assert!(!run.join("result.json").exists());
+    // Whatever checkpoint exists holds finite parameters only.
+    let model = run.join("checkpoint").join("model.safetensors");
+    if model.exists() {
+        let tensors = candle_core::safetensors::load(&model, &candle_core::Device::Cpu).unwrap();
+        for (name, t) in tensors {
+            let sum: f32 = t
+                .to_dtype(candle_core::DType::F32)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap();
+            assert!(
+                sum.is_finite(),
+                "{name} is not finite in the kept checkpoint"
+            );
+        }
+    }
+}

@@ -184,6 +184,18 @@ fn old_path(dir: &Path) -> PathBuf {
 impl Trainer {
     /// Writes the checkpoint (atomically as a whole directory).
     pub(crate) fn save_checkpoint(&mut self) -> anyhow::Result<()> {
+        // Never replace a good checkpoint with a diverged model.
+        for (name, var) in &self.vars {
+            let sum: f32 = var.as_tensor().sum_all()?.to_scalar()?;
+            if !sum.is_finite() {
+                anyhow::bail!(
+                    "parameter {name} is not finite after step {}; not checkpointing (the last good \
+                     checkpoint in {} is intact)",
+                    self.progress.global_step,
+                    self.dir.checkpoint().display()
+                );
+            }
+        }
         let root = self.dir.root().to_path_buf();
         let tmp = tempfile::Builder::new()
             .prefix(".checkpoint-")

@@ -382,6 +382,18 @@ impl Trainer {
             (Some(t), true) => Some(t.forward(&images, Mode::Eval)?.detach()),
             _ => None,
         };
+        // relu(NaN) is 0 in candle, so a diverged model can still give a finite loss: check the
+        // descriptors themselves.
+        let descriptor_sum: f32 = descriptors.sum_all()?.to_scalar()?;
+        if !descriptor_sum.is_finite() {
+            bail!(
+                "non-finite descriptors at environment {} step {} (the model diverged); \
+                 the last good checkpoint in {} is intact",
+                self.env_names()[env],
+                self.progress.global_step + 1,
+                self.dir.checkpoint().display()
+            );
+        }
         let triplet = triplet_loss(&descriptors, &shape, &mut self.miner)?;
         let ctx = StepContext {
             descriptors: &descriptors,
@@ -523,7 +535,8 @@ impl Trainer {
             }
             if matches!(outcome, StepOutcome::Trained { .. }) {
                 let step = self.progress.global_step;
-                if self.spec.checkpoint_every > 0 && step.is_multiple_of(self.spec.checkpoint_every) {
+                if self.spec.checkpoint_every > 0 && step.is_multiple_of(self.spec.checkpoint_every)
+                {
                     self.save_checkpoint()?;
                 }
                 if self.options.stop_after_steps == Some(step) {
