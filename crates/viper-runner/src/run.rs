@@ -40,13 +40,27 @@ pub struct RunSpec {
 }
 
 impl RunSpec {
-    /// SHA-256 (hex) of the canonical JSON of the spec (keys sorted, no whitespace), the root
-    /// excluded so that the same data moved elsewhere keeps its runs.
+    /// SHA-256 (hex) of the canonical JSON of the spec (keys sorted, no whitespace). The dataset
+    /// spec and model profile enter by their resolved contents (a spec file edited → new hash;
+    /// the same spec by name or by path → same hash); the root and checkpoint interval are left
+    /// out, so the same data moved elsewhere keeps its runs.
     pub fn hash(&self) -> String {
         let mut value = serde_json::to_value(self).expect("RunSpec serialises");
         if let Some(map) = value.as_object_mut() {
             map.remove("root");
             map.remove("checkpoint_every");
+            if let Ok(spec) = viper_datasets::DatasetSpec::resolve(&self.dataset) {
+                map.insert(
+                    "dataset".into(),
+                    serde_json::to_value(spec).expect("spec serialises"),
+                );
+            }
+            if let Ok(profile) = viper_models::ModelProfile::load(&self.profile) {
+                map.insert(
+                    "profile".into(),
+                    serde_json::to_value(profile).expect("profile serialises"),
+                );
+            }
         }
         canonical_hash(&value)
     }
@@ -228,6 +242,31 @@ mod tests {
         let mut edited = base.clone();
         edited.method.optimizer.lr = 0.01;
         assert_ne!(base.hash(), edited.hash());
+    }
+
+    #[test]
+    fn hash_follows_the_dataset_spec_contents_not_its_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let text = include_str!("../../../datasets-spec/nordland.toml");
+        let same = dir.path().join("same.toml");
+        std::fs::write(&same, text).unwrap();
+        let edited = dir.path().join("edited.toml");
+        std::fs::write(
+            &edited,
+            text.replace("epochs = [3, 3, 3, 3]", "epochs = [1, 1, 1, 1]"),
+        )
+        .unwrap();
+        let base = spec();
+        let by_path = RunSpec {
+            dataset: same.display().to_string(),
+            ..base.clone()
+        };
+        let changed = RunSpec {
+            dataset: edited.display().to_string(),
+            ..base.clone()
+        };
+        assert_eq!(base.hash(), by_path.hash());
+        assert_ne!(base.hash(), changed.hash());
     }
 
     #[test]
