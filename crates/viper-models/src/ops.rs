@@ -1,42 +1,40 @@
 //! The convolutional primitives of the CNN backbone, in one place.
 //!
-//! Every conv / pool / bias+ReLU of VGG goes through these functions so that a faster
-//! implementation (the custom CPU kernels of `viper-kernels`) can be swapped in here without
-//! touching the models. Each must stay differentiable with a *correct* gradient: candle
-//! 0.11.1's own `max_pool2d` backward scales by 1/k², which is why [`max_pool2x2`] is built
-//! from a reshape and a max reduction.
+//! Every conv / pool / bias+ReLU of VGG goes through these functions, which delegate to
+//! `viper-kernels`: on the CPU in f32/f64 its custom ops (im2col + GEMM convolution with a
+//! fast backward, a fused conv+bias+ReLU, a max-pool that saves its argmax); elsewhere candle's
+//! own ops. Each stays differentiable with a *correct* gradient: candle 0.11.1's own
+//! `max_pool2d` backward scales by 1/k², so it is never used.
 
 use candle_core::{Result, Tensor};
+use viper_kernels::ConvParams;
 
 /// 2-D convolution of an NCHW batch with an OIHW `weight`, stride 1, zero `padding` on
 /// every side, no bias.
 pub fn conv2d(x: &Tensor, weight: &Tensor, padding: usize) -> Result<Tensor> {
-    x.conv2d(weight, padding, 1, 1, 1)
+    viper_kernels::conv2d(x, weight, None, ConvParams { stride: 1, padding })
 }
 
 /// `relu(x + bias)` with a per-channel `bias` of length C over an NCHW `x`.
 pub fn bias_relu(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    let c = bias.dim(0)?;
-    x.broadcast_add(&bias.reshape((1, c, 1, 1))?)?.relu()
+    viper_kernels::bias_relu(x, bias)
 }
 
-/// `relu(conv2d(x, weight, padding) + bias)`: one VGG layer, the unit a fused kernel replaces.
+/// `relu(conv2d(x, weight, padding) + bias)`: one VGG layer, fused into one kernel on the CPU.
 pub fn conv_bias_relu(
     x: &Tensor,
     weight: &Tensor,
     bias: &Tensor,
     padding: usize,
 ) -> Result<Tensor> {
-    bias_relu(&conv2d(x, weight, padding)?, bias)
+    viper_kernels::conv2d_bias_relu(x, weight, bias, ConvParams { stride: 1, padding })
 }
 
 /// 2×2 max-pool with stride 2 (floor mode: an odd last row/column is dropped, as PyTorch).
-/// The gradient goes to the maximum of each window (to every tied maximum).
+/// The gradient goes to the maximum of each window (on ties: the first one on the CPU kernel,
+/// as PyTorch; every tied maximum on candle's fallback path).
 pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
-    let (ho, wo) = (h / 2, w / 2);
-    let x = x.narrow(2, 0, ho * 2)?.narrow(3, 0, wo * 2)?.contiguous()?;
-    x.reshape((b, c, ho, 2, wo, 2))?.max(5)?.max(3)
+    viper_kernels::max_pool2x2(x)
 }
 
 #[cfg(test)]
