@@ -7,7 +7,11 @@ use std::process::ExitCode;
 mod cli;
 
 #[derive(Parser)]
-#[command(name = "viper", version, about = "Visual incremental place recognition (VIPeR) and its baselines")]
+#[command(
+    name = "viper",
+    version,
+    about = "Visual incremental place recognition (VIPeR) and its baselines"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
