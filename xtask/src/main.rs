@@ -18,8 +18,6 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Task {
-    /// Placeholder until the first task lands.
-    Hello,
     /// Time a VGG-19 CPU training step: stock candle vs viper-kernels (issue 7).
     BenchTrain(bench_train::Args),
     /// Table I: the 10 method rows on the three datasets (synthetic worlds unless --data-root).
@@ -32,10 +30,6 @@ enum Task {
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().task {
-        Task::Hello => {
-            println!("xtask ready");
-            Ok(())
-        }
         Task::BenchTable(args) => bench_table::run_table(
             &args,
             "Table I: R@100P continual metrics",
