@@ -3,7 +3,7 @@
 //!
 //! Images are read in file-name order, converted to RGB, resized to the profile's input size
 //! (bilinear, `image`'s Triangle filter; close to but not bit-equal with PIL's antialiased
-//! resize) and scaled to [0,1] without mean/std normalisation (PROTOCOL.md, Data). The
+//! resize) and scaled to \[0,1\] without mean/std normalisation (PROTOCOL.md, Data). The
 //! descriptors are the model's raw B×d output in evaluation mode (no L2: cosine is used
 //! downstream), written as an N×d float32 `.npy`.
 
@@ -86,7 +86,7 @@ pub fn list_images(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// Load images as a B×3×H×W f32 tensor in [0,1], resized to `height`×`width`.
+/// Load images as a B×3×H×W f32 tensor in \[0,1\], resized to `height`×`width`.
 pub fn load_batch(paths: &[PathBuf], height: usize, width: usize) -> anyhow::Result<Tensor> {
     let mut data = Vec::with_capacity(paths.len() * 3 * height * width);
     for path in paths {
