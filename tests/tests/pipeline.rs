@@ -9,7 +9,10 @@ use viper_metrics::{r100p_per_query, SquareMatrix};
 use viper_models::{AggregatorKind, Mode, Model, ModelProfile};
 use viper_synth::{Profile, Selection, SynthConfig};
 
-const SPEC: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../datasets-spec/synth-nordland.toml");
+const SPEC: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../datasets-spec/synth-nordland.toml"
+);
 
 #[test]
 fn synthetic_world_loads_and_evaluates_end_to_end() -> anyhow::Result<()> {
@@ -59,7 +62,11 @@ fn synthetic_world_loads_and_evaluates_end_to_end() -> anyhow::Result<()> {
     }
     let images = Tensor::from_vec(pixels, (n, 3, size[0], size[1]), &Device::Cpu)?;
     let descriptors = model.forward(&images, Mode::Eval)?;
-    let norms = descriptors.sqr()?.sum_keepdim(1)?.sqrt()?.clamp(1e-8, f64::MAX)?;
+    let norms = descriptors
+        .sqr()?
+        .sum_keepdim(1)?
+        .sqrt()?
+        .clamp(1e-8, f64::MAX)?;
     let unit = descriptors.broadcast_div(&norms)?;
     let cosine: Vec<f32> = unit.matmul(&unit.t()?)?.flatten_all()?.to_vec1()?;
     assert!(cosine.iter().all(|c| c.is_finite()));
@@ -67,6 +74,9 @@ fn synthetic_world_loads_and_evaluates_end_to_end() -> anyhow::Result<()> {
         SquareMatrix::new(&cosine, n)?,
         SquareMatrix::new(&relevant, n)?,
     )?;
-    assert!((0.0..=expected).contains(&recall), "{recall} outside [0, {expected}]");
+    assert!(
+        (0.0..=expected).contains(&recall),
+        "{recall} outside [0, {expected}]"
+    );
     Ok(())
 }
