@@ -207,21 +207,6 @@ fn progress(len: usize, what: &str) -> ProgressBar {
     bar
 }
 
-/// Writes `text` to `path` atomically (temp file in the same folder, then rename).
-fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    let mut tmp = tempfile::NamedTempFile::new_in(dir)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    tmp.write_all(text.as_bytes())
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    tmp.persist(path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
-}
-
 fn relevance(args: RelevanceArgs) -> anyhow::Result<()> {
     let ds = open(&args.dataset, &args.root)?;
     let frames: Vec<&Frame> = match args.split {
@@ -252,7 +237,7 @@ fn relevance(args: RelevanceArgs) -> anyhow::Result<()> {
             .iter()
             .map(|f| format!("{}\n", f.image.display()))
             .collect();
-        write_atomic(list, &text)?;
+        viper_runner::atomic::write_bytes(list, text.as_bytes())?;
     }
     eprintln!(
         "{}: {n}×{n} relevance of {} ({}) written to {}",
