@@ -292,6 +292,24 @@ fn pack_images<T: WithDType>(g: &ConvGeom, images: &[T], packed: &mut Vec<T>) {
     }
 }
 
+/// The `[k, nt]` patch matrix of output rows `r0..r1` of one image and its row stride: the
+/// input itself for a 1×1 stride-1 conv, else im2col into `col`.
+fn tile_patches<'a, T: WithDType>(
+    g: &ConvGeom,
+    x: &'a [T],
+    (r0, r1): (usize, usize),
+    col: &'a mut Vec<T>,
+) -> (&'a [T], usize) {
+    let nt = (r1 - r0) * g.wo;
+    if g.is_pointwise() {
+        (&x[r0 * g.wo..], g.ho * g.wo)
+    } else {
+        col.resize(g.k() * nt, T::from_f64(0.0));
+        im2col(x, g, (r0, r1), col, nt, 0);
+        (&col[..], nt)
+    }
+}
+
 /// Forward of one unit: `y = W · im2col(x)`.
 fn forward_unit<T: WithDType>(
     g: &ConvGeom,
@@ -308,13 +326,7 @@ fn forward_unit<T: WithDType>(
     if imgs == 1 {
         for (r0, r1) in g.tiles() {
             let nt = (r1 - r0) * g.wo;
-            let (rhs, rhs_rs) = if g.is_pointwise() {
-                (&x[r0 * g.wo..], hw)
-            } else {
-                s.col.resize(k * nt, zero);
-                im2col(x, g, (r0, r1), &mut s.col, nt, 0);
-                (&s.col[..], nt)
-            };
+            let (rhs, rhs_rs) = tile_patches(g, x, (r0, r1), &mut s.col);
             // SAFETY: y holds c_out rows of hw, tile columns r0·wo..r1·wo; wt is [c_out, k];
             // rhs is [k, nt] with row stride rhs_rs.
             unsafe {
@@ -467,13 +479,7 @@ fn grad_weight_unit<T: WithDType>(
     if imgs == 1 {
         for (r0, r1) in g.tiles() {
             let nt = (r1 - r0) * g.wo;
-            let (rhs, rhs_cs) = if g.is_pointwise() {
-                (&x[r0 * g.wo..], hw)
-            } else {
-                s.col.resize(k * nt, zero);
-                im2col(x, g, (r0, r1), &mut s.col, nt, 0);
-                (&s.col[..], nt)
-            };
+            let (rhs, rhs_cs) = tile_patches(g, x, (r0, r1), &mut s.col);
             // SAFETY: dy tile is [c_out, nt] with row stride hw; the transposed patch matrix
             // is read with strides (1, rhs_cs) from a [k, ·] buffer; dw is [c_out, k].
             unsafe {
