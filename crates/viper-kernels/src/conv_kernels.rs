@@ -581,21 +581,28 @@ pub(crate) fn conv_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) ->
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.in_image(), per * g.out_image());
     if parallel {
-        x.par_chunks(x_len)
-            .zip(dy.par_chunks(y_len))
-            .fold(
-                || (vec![zero; len], Scratch::default()),
-                |(mut dw, mut s), (xu, dyu)| {
+        // A fixed partition of the units into one contiguous group per thread, summed in group
+        // order: rayon's `fold` groups by work stealing, which made the sum (and so training)
+        // differ from run to run.
+        let units = g.batch.div_ceil(per);
+        let per_group = units.div_ceil(rayon::current_num_threads().max(1));
+        let partials: Vec<Vec<T>> = x
+            .par_chunks(x_len * per_group)
+            .zip(dy.par_chunks(y_len * per_group))
+            .map(|(xg, dyg)| {
+                let (mut dw, mut s) = (vec![zero; len], Scratch::default());
+                for (xu, dyu) in xg.chunks(x_len).zip(dyg.chunks(y_len)) {
                     grad_weight_unit(g, xu, dyu, &mut dw, &mut s, par);
-                    (dw, s)
-                },
-            )
-            .map(|(dw, _)| dw)
-            .reduce_with(|mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(a, &b)| *a += b);
-                a
+                }
+                dw
             })
-            .unwrap_or_else(|| vec![zero; len])
+            .collect();
+        let mut parts = partials.into_iter();
+        let mut total = parts.next().unwrap_or_else(|| vec![zero; len]);
+        for part in parts {
+            total.iter_mut().zip(&part).for_each(|(a, &b)| *a += b);
+        }
+        total
     } else {
         let (mut dw, mut s) = (vec![zero; len], Scratch::default());
         for (xu, dyu) in x.chunks(x_len).zip(dy.chunks(y_len)) {

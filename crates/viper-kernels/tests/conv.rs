@@ -231,3 +231,33 @@ fn fused_conv_bias_relu_matches_candle_with_gradients() -> Result<()> {
     }
     Ok(())
 }
+
+#[test]
+fn repeated_runs_give_bit_identical_gradients() -> Result<()> {
+    // Training is reproducible only if a fixed thread count gives the same bits every time:
+    // the weight gradient is a sum over images spread across the pool, so its grouping must
+    // not follow rayon's work stealing.
+    let case = (64, 3, 4, 24, 24, 3, 1, 1);
+    let (x, w, b) = inputs(501, &case, DType::F32)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(4)
+        .build()
+        .expect("pool");
+    let grad_w = || -> Result<Vec<f32>> {
+        pool.install(|| {
+            let y = conv2d(&x, &w, Some(&b), params(&case))?;
+            let g = y.sqr()?.sum_all()?.backward()?;
+            Ok(g.get(&w).expect("gw").flatten_all()?.to_vec1::<f32>()?)
+        })
+    };
+    let first = grad_w()?;
+    for run in 1..20 {
+        let again = grad_w()?;
+        let same = first
+            .iter()
+            .zip(&again)
+            .all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "run {run} differs from run 0");
+    }
+    Ok(())
+}

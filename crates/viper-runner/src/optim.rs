@@ -9,6 +9,9 @@
 //! p   ← p − lr · d
 //! ```
 //! With `momentum = 0` no buffer is kept and this is plain SGD.
+//!
+//! With `max_grad_norm = m`, the gradients are first scaled as `torch.nn.utils.clip_grad_norm_`
+//! does: `g ← g · min(1, m / (‖g‖ + 1e-6))`, where `‖g‖` is the L2 norm over all variables.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -37,6 +40,10 @@ pub struct SgdConfig {
     /// Nesterov momentum (requires `momentum > 0` and `dampening = 0`, as in PyTorch).
     #[serde(default)]
     pub nesterov: bool,
+    /// Clip the global gradient L2 norm to this value before the update (`None`: no clipping).
+    /// Absent from a config's JSON when unset, so older run hashes stay valid.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_grad_norm: Option<f64>,
 }
 
 impl SgdConfig {
@@ -55,6 +62,11 @@ impl SgdConfig {
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 bail!("optimizer.{name} must be a finite number ≥ 0, got {v}");
+            }
+        }
+        if let Some(m) = self.max_grad_norm {
+            if !(m.is_finite() && m > 0.0) {
+                bail!("optimizer.max_grad_norm must be a positive finite number, got {m}");
             }
         }
         if self.nesterov && (self.momentum <= 0.0 || self.dampening != 0.0) {
@@ -88,9 +100,17 @@ impl Optimizer for SgdMomentum {
 
     fn step(&mut self, grads: &GradStore) -> candle_core::Result<()> {
         let c = self.config;
+        let scale = match c.max_grad_norm {
+            Some(max) => clip_scale(&self.vars, grads, max)?,
+            None => 1.0,
+        };
         for (var, buffer) in self.vars.iter().zip(self.buffers.iter_mut()) {
             let Some(grad) = grads.get(var) else { continue };
-            let mut grad = grad.clone();
+            let mut grad = if scale < 1.0 {
+                (grad * scale)?
+            } else {
+                grad.clone()
+            };
             if c.weight_decay != 0.0 {
                 grad = (grad + (var.as_tensor() * c.weight_decay)?)?;
             }
@@ -179,6 +199,21 @@ impl SgdMomentum {
     }
 }
 
+/// `min(1, max / (‖g‖ + 1e-6))` over every variable that has a gradient (PyTorch's rule).
+fn clip_scale(vars: &[Var], grads: &GradStore, max: f64) -> candle_core::Result<f64> {
+    let mut squares = 0.0f64;
+    for var in vars {
+        if let Some(g) = grads.get(var) {
+            squares += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_scalar::<f64>()?;
+        }
+    }
+    Ok((max / (squares.sqrt() + 1e-6)).min(1.0))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -190,6 +225,7 @@ mod tests {
             dampening,
             weight_decay: wd,
             nesterov,
+            max_grad_norm: None,
         }
     }
 
@@ -263,6 +299,28 @@ mod tests {
         assert_close(
             &run_steps(cfg(0.0, 0.0, 0.5, false), &[1.0], &[2.0], 2),
             &[1.61],
+        );
+    }
+
+    #[test]
+    fn gradient_norm_is_clipped_over_all_elements() {
+        // c = [3, 4]: ‖g‖ = 5 > 1, so g ← g/(5 + 1e-6) ≈ [0.6, 0.8]; lr 0.1 → p = −[0.06, 0.08].
+        let clipped = SgdConfig {
+            max_grad_norm: Some(1.0),
+            ..cfg(0.0, 0.0, 0.0, false)
+        };
+        assert_close(
+            &run_steps(clipped, &[3.0, 4.0], &[0.0, 0.0], 1),
+            &[-0.06, -0.08],
+        );
+        // ‖g‖ = 5 < 10 leaves the gradient alone: p = −0.1·[3, 4].
+        let loose = SgdConfig {
+            max_grad_norm: Some(10.0),
+            ..cfg(0.0, 0.0, 0.0, false)
+        };
+        assert_close(
+            &run_steps(loose, &[3.0, 4.0], &[0.0, 0.0], 1),
+            &[-0.3, -0.4],
         );
     }
 
