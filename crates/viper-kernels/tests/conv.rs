@@ -247,7 +247,7 @@ fn repeated_runs_give_bit_identical_gradients() -> Result<()> {
         pool.install(|| {
             let y = conv2d(&x, &w, Some(&b), params(&case))?;
             let g = y.sqr()?.sum_all()?.backward()?;
-            Ok(g.get(&w).expect("gw").flatten_all()?.to_vec1::<f32>()?)
+            g.get(&w).expect("gw").flatten_all()?.to_vec1::<f32>()
         })
     };
     let first = grad_w()?;
