@@ -186,6 +186,8 @@ pub fn run_table(
                         method: method.to_string(),
                         aggregator: agg.to_string(),
                         seed,
+                        more_datasets: Vec::new(),
+                        init: None,
                     });
                     cells.len() - 1
                 });

@@ -24,6 +24,10 @@ pub struct Cell {
     pub aggregator: String,
     /// Seed.
     pub seed: u64,
+    /// Datasets trained after `dataset` (specs as for `dataset`): a multi-dataset run.
+    pub more_datasets: Vec<String>,
+    /// Initial model (`viper train --init`), e.g. a DINOv2 backbone.
+    pub init: Option<viper_runner::run::InitWeights>,
 }
 
 /// Where and how cells run.
@@ -135,6 +139,15 @@ impl Runner {
             profile: self.profile.clone(),
             seed: cell.seed,
             checkpoint_every: 0,
+            more_datasets: cell
+                .more_datasets
+                .iter()
+                .map(|d| viper_runner::run::DatasetSource {
+                    dataset: d.clone(),
+                    root: self.data_root.clone(),
+                })
+                .collect(),
+            init: cell.init.clone(),
         })
     }
 
@@ -179,6 +192,12 @@ impl Runner {
                 .arg(&self.data_root)
                 .arg("--out")
                 .arg(&dir);
+            for more in &cell.more_datasets {
+                cmd.args(["--dataset", more]);
+            }
+            if let Some(init) = &cell.init {
+                cmd.arg("--init").arg(&init.path);
+            }
         }
         let cache = output_dir()
             .join("cache")

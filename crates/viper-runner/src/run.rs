@@ -37,6 +37,58 @@ pub struct RunSpec {
     /// Checkpoint every this many optimizer steps (0: only after each environment).
     #[serde(default)]
     pub checkpoint_every: u64,
+    /// Datasets trained after `dataset`, in order: a multi-dataset run (M.D.M.S, Table II) whose
+    /// environment sequence is the concatenation of every dataset's environments. Empty for a
+    /// single-dataset run, and then absent from the JSON, so single-dataset hashes are unchanged.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub more_datasets: Vec<DatasetSource>,
+    /// Initial model (a whole model saved by `viper model init`, e.g. with a DINOv2 backbone);
+    /// `None`: initialised from the seed. Absent from the JSON when `None`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<InitWeights>,
+}
+
+/// One dataset of a run: its spec (name or path) and its root directory.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetSource {
+    /// Dataset spec name (`robotcar`, `nordland`, `tartanair`) or path.
+    pub dataset: String,
+    /// Dataset root directory.
+    pub root: PathBuf,
+}
+
+/// Initial weights of a run, identified by content: the hash uses `sha256`, not the path.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitWeights {
+    /// The model file (.safetensors).
+    pub path: PathBuf,
+    /// SHA-256 (hex) of the file, checked when the run loads it.
+    pub sha256: String,
+}
+
+impl InitWeights {
+    /// Records `path` with the SHA-256 of its contents.
+    pub fn of(path: &Path) -> anyhow::Result<Self> {
+        Ok(Self {
+            path: path.to_path_buf(),
+            sha256: file_sha256(path)?,
+        })
+    }
+}
+
+/// SHA-256 (hex) of a file's contents, streamed.
+pub fn file_sha256(path: &Path) -> anyhow::Result<String> {
+    let mut file =
+        std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut file, &mut hasher).with_context(|| format!("reading {}", path.display()))?;
+    Ok(hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 impl RunSpec {
@@ -45,15 +97,21 @@ impl RunSpec {
     /// the same spec by name or by path → same hash); the root and checkpoint interval are left
     /// out, so the same data moved elsewhere keeps its runs.
     pub fn hash(&self) -> String {
+        let resolved = |name: &str| match viper_datasets::DatasetSpec::resolve(name) {
+            Ok(spec) => serde_json::to_value(spec).expect("spec serialises"),
+            Err(_) => serde_json::Value::String(name.to_string()),
+        };
         let mut value = serde_json::to_value(self).expect("RunSpec serialises");
         if let Some(map) = value.as_object_mut() {
             map.remove("root");
             map.remove("checkpoint_every");
-            if let Ok(spec) = viper_datasets::DatasetSpec::resolve(&self.dataset) {
-                map.insert(
-                    "dataset".into(),
-                    serde_json::to_value(spec).expect("spec serialises"),
-                );
+            map.insert("dataset".into(), resolved(&self.dataset));
+            if !self.more_datasets.is_empty() {
+                let more = self.more_datasets.iter().map(|d| resolved(&d.dataset));
+                map.insert("more_datasets".into(), more.collect());
+            }
+            if let Some(init) = &self.init {
+                map.insert("init".into(), init.sha256.clone().into());
             }
             if let Ok(profile) = viper_models::ModelProfile::load(&self.profile) {
                 map.insert(
@@ -63,6 +121,22 @@ impl RunSpec {
             }
         }
         canonical_hash(&value)
+    }
+
+    /// Every dataset of the run in training order (`dataset` first, then `more_datasets`).
+    pub fn sources(&self) -> Vec<DatasetSource> {
+        std::iter::once(DatasetSource {
+            dataset: self.dataset.clone(),
+            root: self.root.clone(),
+        })
+        .chain(self.more_datasets.iter().cloned())
+        .collect()
+    }
+
+    /// The datasets for messages: `nordland`, or `tartanair + nordland + robotcar`.
+    pub fn dataset_label(&self) -> String {
+        let names: Vec<String> = self.sources().into_iter().map(|s| s.dataset).collect();
+        names.join(" + ")
     }
 }
 
@@ -83,8 +157,13 @@ pub struct RunResult {
     pub spec: RunSpec,
     /// [`RunSpec::hash`], for run reuse.
     pub spec_hash: String,
-    /// Environment names in training order.
+    /// Environment names in training order (a multi-dataset run prefixes each with its
+    /// dataset's spec name: `synth-nordland/spring`).
     pub environments: Vec<String>,
+    /// Multi-dataset runs: which environments (matrix rows and columns) belong to which dataset.
+    /// Empty for a single-dataset run.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub blocks: Vec<DatasetBlock>,
     /// R@100P: `matrix[i][j]` after training environment i on environment j, with the
     /// before-training row as `baseline`.
     pub evaluation: viper_metrics::EvalMatrix,
@@ -100,6 +179,17 @@ pub struct RunResult {
     pub git_revision: Option<String>,
     /// `viper` version.
     pub version: String,
+}
+
+/// The environments of one dataset inside a multi-dataset run: `start..start + len`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetBlock {
+    /// The dataset's spec name (`synth-nordland`).
+    pub dataset: String,
+    /// Index of its first environment in the run's sequence.
+    pub start: usize,
+    /// Number of its environments.
+    pub len: usize,
 }
 
 /// Statistics of training one environment.
@@ -214,6 +304,15 @@ mod tests {
             profile: "quick".into(),
             seed: 0,
             checkpoint_every: 0,
+            more_datasets: Vec::new(),
+            init: None,
+        }
+    }
+
+    fn source(dataset: &str, root: &str) -> DatasetSource {
+        DatasetSource {
+            dataset: dataset.into(),
+            root: root.into(),
         }
     }
 
@@ -267,6 +366,76 @@ mod tests {
         };
         assert_eq!(base.hash(), by_path.hash());
         assert_ne!(base.hash(), changed.hash());
+    }
+
+    #[test]
+    fn single_dataset_specs_keep_their_json_and_hash() {
+        // A spec.json written before multi-dataset runs existed has neither key; it still parses,
+        // prints without them, and so hashes as it did.
+        let s = spec();
+        let value = serde_json::to_value(&s).unwrap();
+        let map = value.as_object().unwrap();
+        assert!(!map.contains_key("more_datasets") && !map.contains_key("init"));
+        let old = serde_json::to_string(&value).unwrap();
+        let parsed: RunSpec = serde_json::from_str(&old).unwrap();
+        assert_eq!(parsed.hash(), s.hash());
+        assert_eq!(s.sources(), vec![source("nordland", "/data/nordland")]);
+        assert_eq!(s.dataset_label(), "nordland");
+    }
+
+    #[test]
+    fn multi_dataset_hash_follows_the_datasets_and_their_order_not_their_roots() {
+        let single = spec();
+        let mut multi = spec();
+        multi.dataset = "tartanair".into();
+        multi.more_datasets = vec![source("nordland", "/a"), source("robotcar", "/b")];
+        let mut moved = multi.clone();
+        moved.more_datasets = vec![source("nordland", "/x"), source("robotcar", "/y")];
+        let mut reordered = multi.clone();
+        reordered.more_datasets.reverse();
+        assert_ne!(single.hash(), multi.hash());
+        assert_eq!(multi.hash(), moved.hash());
+        assert_ne!(multi.hash(), reordered.hash());
+        assert_eq!(multi.dataset_label(), "tartanair + nordland + robotcar");
+        assert_eq!(multi.sources().len(), 3);
+        let text = serde_json::to_string(&multi).unwrap();
+        assert_eq!(serde_json::from_str::<RunSpec>(&text).unwrap(), multi);
+    }
+
+    #[test]
+    fn init_weights_enter_the_hash_by_content() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("a.safetensors");
+        let b = dir.path().join("b.safetensors");
+        std::fs::write(&a, b"abc").unwrap();
+        std::fs::write(&b, b"abc").unwrap();
+        let wa = InitWeights::of(&a).unwrap();
+        // SHA-256 of the 3 bytes `abc` (FIPS 180-2 test vector).
+        assert_eq!(
+            wa.sha256,
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+        let with_a = RunSpec {
+            init: Some(wa),
+            ..spec()
+        };
+        let with_b = RunSpec {
+            init: Some(InitWeights::of(&b).unwrap()),
+            ..spec()
+        };
+        assert_eq!(with_a.hash(), with_b.hash());
+        assert_ne!(with_a.hash(), spec().hash());
+        std::fs::write(&b, b"abd").unwrap();
+        let changed = RunSpec {
+            init: Some(InitWeights::of(&b).unwrap()),
+            ..spec()
+        };
+        assert_ne!(with_a.hash(), changed.hash());
+        let err = format!(
+            "{:#}",
+            InitWeights::of(&dir.path().join("none")).unwrap_err()
+        );
+        assert!(err.contains("none"), "{err}");
     }
 
     #[test]

@@ -1,8 +1,11 @@
 //! `viper train`: runs one method on one dataset through all its environments and writes
 //! `RUN_DIR/result.json` (evaluation matrix, AP/BWT/FWT, timings), checkpoints and a log.
+//! `--dataset` given several times trains across datasets (M.D.M.S, Table II): their
+//! environment sequences concatenated, each environment with its own dataset's rules.
 //!
 //! ```text
 //! viper train --dataset nordland --root DATA --method viper --aggregator gem --profile quick --out RUN
+//! viper train --dataset tartanair --dataset nordland --dataset robotcar --root DATA ... --out RUN
 //! viper train --resume RUN
 //! ```
 
@@ -11,18 +14,20 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use clap::Args;
 use viper_runner::method;
-use viper_runner::run::RunSpec;
+use viper_runner::run::{DatasetSource, InitWeights, RunSpec};
 use viper_runner::trainer::{self, TrainOptions};
 
 /// Arguments of `viper train`.
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Dataset spec: robotcar, nordland, tartanair, or a spec .toml file.
+    /// Dataset spec: robotcar, nordland, tartanair, or a spec .toml file. Repeat it to train
+    /// across datasets in the given order (their environments concatenated).
     #[arg(long, required_unless_present = "resume")]
-    pub dataset: Option<String>,
-    /// Folder holding robotcar/, nordland/, tartanair/ (e.g. from `viper synth`).
+    pub dataset: Vec<String>,
+    /// Folder holding robotcar/, nordland/, tartanair/ (e.g. from `viper synth`): once for all
+    /// datasets, or once per `--dataset` in the same order.
     #[arg(long, required_unless_present = "resume")]
-    pub root: Option<PathBuf>,
+    pub root: Vec<PathBuf>,
     /// Method: finetune, ewc, si, airloop, incloud, viper, an ablation variant, or a .toml file.
     #[arg(long, required_unless_present = "resume")]
     pub method: Option<String>,
@@ -41,11 +46,15 @@ pub struct TrainArgs {
     /// Also checkpoint every N optimizer steps (0: only after each environment).
     #[arg(long, default_value_t = 0)]
     pub checkpoint_every: u64,
+    /// Initial model: a whole model saved by `viper model init` (e.g. with a DINOv2 backbone,
+    /// docs/weights.md) for the same profile and aggregator; recorded by its SHA-256.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     /// Relevance cache directory (default RUN_DIR/cache); share it between runs.
     #[arg(long)]
     pub cache_dir: Option<PathBuf>,
     /// Continue the run in this directory from its last checkpoint.
-    #[arg(long, conflicts_with_all = ["dataset", "root", "method", "out"])]
+    #[arg(long, conflicts_with_all = ["dataset", "root", "method", "out", "init"])]
     pub resume: Option<PathBuf>,
     /// No progress bars.
     #[arg(long)]
@@ -65,20 +74,25 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let (result, dir) = if let Some(dir) = &args.resume {
         (trainer::resume(dir, options), dir.clone())
     } else {
-        let (Some(dataset), Some(root), Some(method), Some(out)) =
-            (args.dataset, args.root, args.method, args.out)
-        else {
+        let (Some(method), Some(out)) = (args.method, args.out) else {
             bail!("--dataset, --root, --method and --out are required without --resume");
         };
+        let mut sources = dataset_sources(&args.dataset, &args.root)?.into_iter();
+        let first = sources
+            .next()
+            .context("--dataset is required without --resume")?;
         let method = method::resolve(&method)?;
+        let init = args.init.as_deref().map(InitWeights::of).transpose()?;
         let spec = RunSpec {
-            dataset,
-            root,
+            dataset: first.dataset,
+            root: first.root,
             method,
             aggregator: args.aggregator,
             profile: args.profile,
             seed: args.seed,
             checkpoint_every: args.checkpoint_every,
+            more_datasets: sources.collect(),
+            init,
         };
         (trainer::train(spec, &out, options), out)
     };
@@ -97,7 +111,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         "{} {} on {}: AP {:.3}  BWT {}  FWT {}  ({:.1} s) → {}",
         result.spec.method.name,
         result.spec.aggregator,
-        result.spec.dataset,
+        result.spec.dataset_label(),
         m.ap,
         m.bwt.map_or("-".into(), |v| format!("{v:.3}")),
         m.fwt.map_or("-".into(), |v| format!("{v:.3}")),
@@ -105,4 +119,51 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         dir.join("result.json").display()
     );
     Ok(())
+}
+
+/// Pairs each `--dataset` with its `--root`: one root for all, or one per dataset.
+fn dataset_sources(datasets: &[String], roots: &[PathBuf]) -> anyhow::Result<Vec<DatasetSource>> {
+    if datasets.is_empty() || roots.is_empty() {
+        bail!("--dataset, --root, --method and --out are required without --resume");
+    }
+    if roots.len() != 1 && roots.len() != datasets.len() {
+        bail!(
+            "{} --root for {} --dataset: give one --root for all datasets or one per --dataset",
+            roots.len(),
+            datasets.len()
+        );
+    }
+    Ok(datasets
+        .iter()
+        .enumerate()
+        .map(|(i, d)| DatasetSource {
+            dataset: d.clone(),
+            root: roots[if roots.len() == 1 { 0 } else { i }].clone(),
+        })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn roots_pair_with_datasets_one_for_all_or_one_each() {
+        let d = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let r = |v: &[&str]| v.iter().map(PathBuf::from).collect::<Vec<_>>();
+        let one = dataset_sources(&d(&["a", "b"]), &r(&["/w"])).unwrap();
+        assert_eq!(one[1].root, PathBuf::from("/w"));
+        let each = dataset_sources(&d(&["a", "b"]), &r(&["/x", "/y"])).unwrap();
+        assert_eq!(
+            (each[0].root.to_str(), each[1].root.to_str()),
+            (Some("/x"), Some("/y"))
+        );
+        assert_eq!(each[1].dataset, "b");
+        let err = dataset_sources(&d(&["a", "b", "c"]), &r(&["/x", "/y"])).unwrap_err();
+        assert!(
+            err.to_string().contains("2 --root for 3 --dataset"),
+            "{err}"
+        );
+        assert!(dataset_sources(&[], &r(&["/x"])).is_err());
+    }
 }

@@ -275,12 +275,9 @@ impl Trainer {
         self.miner = state.miner;
         self.rng = state.rng.restore()?;
         self.progress = state.progress;
-        let last = self
-            .progress
-            .env
-            .min(self.dataset.spec().environments.len().saturating_sub(1));
+        let last = self.progress.env.min(self.sequence.len().saturating_sub(1));
         for env in 0..=last {
-            self.book.load_environment(&self.dataset, env)?;
+            self.book.load_environment(&self.sequence, env)?;
         }
         Ok(())
     }

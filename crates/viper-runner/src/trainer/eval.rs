@@ -1,10 +1,14 @@
 //! Evaluation of one model on every environment: within-environment self-retrieval over the
-//! test split, cosine similarity, R@100P per query (PROTOCOL.md, Evaluation).
+//! test split, cosine similarity, R@100P per query (PROTOCOL.md, Evaluation). In a
+//! multi-dataset run "every environment" is every environment of every dataset, each with its
+//! own dataset's test rule; queries never cross environments, so never datasets either.
 
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use indicatif::ProgressBar;
 use viper_datasets::{Dataset, RelevanceCache, Split};
+
+use super::sequence::EnvSequence;
 use viper_metrics::{r100p_per_query, SquareMatrix};
 use viper_models::{Mode, Model};
 
@@ -12,29 +16,44 @@ use super::loss::l2_normalize;
 
 /// The test frames of one environment with their ground-truth relevance mask.
 pub struct TestSet {
-    /// Environment name.
+    /// Environment name in the run.
     pub env: String,
+    /// Index of its dataset in the sequence.
+    pub dataset: usize,
+    /// Its name inside that dataset.
+    pub local: String,
     /// Number of test frames N.
     pub n: usize,
     /// N×N relevance (diagonal false).
     pub relevant: Vec<bool>,
 }
 
-/// Builds (or reads from `cache`) the test relevance of every environment.
-pub fn load_test_sets(dataset: &Dataset, cache: &RelevanceCache) -> anyhow::Result<Vec<TestSet>> {
-    let rule = dataset.relevance_rule();
-    let size = dataset.spec().image_size;
+/// Builds (or reads from `cache`) the test relevance of every environment of the sequence.
+pub fn load_test_sets(
+    sequence: &EnvSequence,
+    cache: &RelevanceCache,
+) -> anyhow::Result<Vec<TestSet>> {
     let mut sets = Vec::new();
-    for env in &dataset.spec().environments {
-        let frames = dataset.frames(Split::Test, env)?;
-        anyhow::ensure!(!frames.is_empty(), "environment {env} has no test frames");
+    for (index, env) in sequence.envs().iter().enumerate() {
+        let (dataset, _) = sequence.env(index);
+        let rule = dataset.relevance_rule();
+        let size = dataset.spec().image_size;
+        let local = &env.local;
+        let frames = dataset.frames(Split::Test, local)?;
+        anyhow::ensure!(
+            !frames.is_empty(),
+            "environment {} has no test frames",
+            env.name
+        );
         let matrix = cache.get_or_compute(&rule, size, &frames, || {
-            let geometry = dataset.geometries(env, &frames)?;
+            let geometry = dataset.geometries(local, &frames)?;
             Ok(rule.matrix(&geometry, &|_| {}))
         })?;
         let n = frames.len();
         sets.push(TestSet {
-            env: env.clone(),
+            env: env.name.clone(),
+            dataset: env.dataset,
+            local: local.clone(),
             n,
             relevant: rule.test_mask(&matrix, n),
         });
@@ -69,12 +88,13 @@ pub fn describe(
 /// R@100P of `model` on one test set.
 pub fn evaluate_one(
     model: &Model,
-    dataset: &Dataset,
+    sequence: &EnvSequence,
     set: &TestSet,
     size: [usize; 2],
     bar: &ProgressBar,
 ) -> anyhow::Result<f64> {
-    let g = describe(model, dataset, &set.env, size, bar)?;
+    let dataset = &sequence.datasets()[set.dataset];
+    let g = describe(model, dataset, &set.local, size, bar)?;
     let sim: Vec<f32> = g
         .matmul(&g.t()?)?
         .to_dtype(candle_core::DType::F32)?
@@ -96,12 +116,12 @@ pub fn evaluate_one(
 /// One row of the evaluation matrix: R@100P on every environment.
 pub fn evaluate_all(
     model: &Model,
-    dataset: &Dataset,
+    sequence: &EnvSequence,
     sets: &[TestSet],
     size: [usize; 2],
     bar: &ProgressBar,
 ) -> anyhow::Result<Vec<f64>> {
     sets.iter()
-        .map(|s| evaluate_one(model, dataset, s, size, bar))
+        .map(|s| evaluate_one(model, sequence, s, size, bar))
         .collect()
 }

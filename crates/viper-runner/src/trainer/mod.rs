@@ -20,6 +20,7 @@ mod checkpoint;
 mod eval;
 mod frames;
 mod loss;
+mod sequence;
 
 use std::collections::HashSet;
 use std::io::Write;
@@ -32,7 +33,7 @@ use candle_nn::Optimizer;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use viper_datasets::{Cut, Dataset, DatasetSpec, RelevanceCache, Split};
+use viper_datasets::{Cut, RelevanceCache, Split};
 use viper_memory::{
     AnyMemory, BalancedPairConfig, BalancedPairMemory, Cuts, ReplayMemory, TupleSpec,
 };
@@ -43,6 +44,7 @@ use viper_regularizers::{Regularization, Regularizer, StepContext};
 pub use checkpoint::Progress;
 pub use frames::FrameId;
 pub use loss::{l2_normalize, triplet_loss, TripletLoss};
+pub use sequence::{EnvRef, EnvSequence};
 
 use crate::method::{MemoryConfig, MinerConfig, TripletShape};
 use crate::optim::SgdMomentum;
@@ -79,7 +81,7 @@ impl std::error::Error for Stopped {}
 pub(crate) struct Trainer {
     pub(crate) spec: RunSpec,
     pub(crate) dir: RunDir,
-    pub(crate) dataset: Dataset,
+    pub(crate) sequence: EnvSequence,
     pub(crate) size: [usize; 2],
     pub(crate) epochs: Vec<u32>,
     pub(crate) model: Model,
@@ -189,15 +191,8 @@ enum StepOutcome {
 impl Trainer {
     /// Builds a fresh trainer for `spec` (nothing trained yet).
     fn new(spec: RunSpec, dir: RunDir, options: TrainOptions) -> anyhow::Result<Self> {
-        let dataset_spec = DatasetSpec::resolve(&spec.dataset)?;
-        let dataset = Dataset::open(&spec.root, dataset_spec).with_context(|| {
-            format!(
-                "opening dataset {} under {}",
-                spec.dataset,
-                spec.root.display()
-            )
-        })?;
-        let epochs = dataset.spec().epochs();
+        let sequence = EnvSequence::open(&spec)?;
+        let epochs = sequence.epochs();
         let profile = ModelProfile::load(&spec.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
         let aggregator: AggregatorKind = spec
             .aggregator
@@ -205,6 +200,9 @@ impl Trainer {
             .map_err(|e: String| anyhow::anyhow!(e))?;
         let device = Device::Cpu;
         let model = Model::new(&profile, aggregator, spec.seed, DType::F32, &device)?;
+        if let Some(init) = &spec.init {
+            load_init(&model, init)?;
+        }
         let size = [profile.input_height, profile.input_width];
         let vars = model.trainable_vars();
         let optimizer = SgdMomentum::new(
@@ -222,13 +220,13 @@ impl Trainer {
         };
         let miner = miner_of(&spec.method.miner, spec.seed);
         let regularization = Regularization::from_configs(&spec.method.regularizers)?;
-        let book = FrameBook::new(&dataset, size);
-        let progress = Progress::new(dataset.spec().environments.len());
+        let book = FrameBook::new(&sequence, size);
+        let progress = Progress::new(sequence.len());
         Ok(Self {
             rng: ChaCha8Rng::seed_from_u64(spec.seed),
             spec,
             dir,
-            dataset,
+            sequence,
             size,
             epochs,
             model,
@@ -258,13 +256,13 @@ impl Trainer {
     }
 
     fn env_names(&self) -> Vec<String> {
-        self.dataset.spec().environments.clone()
+        self.sequence.names()
     }
 
     fn evaluate(&self, sets: &[eval::TestSet], label: &str) -> anyhow::Result<Vec<f64>> {
         let total: usize = sets.iter().map(|s| s.n).sum();
         let pb = bar(total as u64, label, &self.options);
-        let row = eval::evaluate_all(&self.model, &self.dataset, sets, self.size, &pb)?;
+        let row = eval::evaluate_all(&self.model, &self.sequence, sets, self.size, &pb)?;
         pb.finish_and_clear();
         Ok(row)
     }
@@ -280,8 +278,14 @@ impl Trainer {
             negatives: shape.negatives,
             max_tries: MAX_TUPLE_TRIES,
         };
-        let rule = self.book.rule().clone();
-        let cuts = move |row: &[f32]| memory_cuts(&rule, row);
+        let store = self.memory.store();
+        let slot_datasets: Vec<usize> = store
+            .occupied_slots()
+            .into_iter()
+            .map(|s| store.item(s).map_or(0, |id| self.book.dataset_of(id.env)))
+            .collect();
+        let book = &self.book;
+        let cuts = |row: &[f32]| book.cuts_for_row(row, &slot_datasets);
         let batch = self.memory.sample(&spec, &cuts, &mut self.rng).ok()?;
         Some(batch.items().into_iter().copied().collect())
     }
@@ -311,7 +315,7 @@ impl Trainer {
             for _ in 0..MAX_TUPLE_TRIES {
                 let n = pool[self.rng.random_range(0..pool.len())];
                 let r = self.book.relevance(&a, &n);
-                if memory_cuts(self.book.rule(), &[r]).neg >= r {
+                if memory_cuts(self.book.rule_of(&a), &[r]).neg >= r {
                     out.push((a, p, n));
                     break;
                 }
@@ -444,7 +448,7 @@ impl Trainer {
     }
 
     fn begin_environment(&mut self, env: usize) -> anyhow::Result<()> {
-        self.book.load_environment(&self.dataset, env)?;
+        self.book.load_environment(&self.sequence, env)?;
         self.memory.begin_environment(&mut self.rng);
         self.regularization.begin_environment(env, &self.vars)?;
         self.progress.begin_environment(env);
@@ -462,10 +466,9 @@ impl Trainer {
                 .filter_map(|s| store.item(s).copied())
                 .collect();
             let book = &self.book;
-            let rule = book.rule();
             let is_positive = |a: &FrameId, b: &FrameId| {
                 let r = book.relevance(a, b);
-                r >= memory_cuts(rule, &[r]).pos
+                r >= memory_cuts(book.rule_of(a), &[r]).pos
             };
             pairs.add_environment(env, &frames, &is_positive, &mut self.rng);
         }
@@ -480,7 +483,7 @@ impl Trainer {
                 .clone()
                 .unwrap_or_else(|| self.dir.root().join("cache")),
         );
-        let sets = eval::load_test_sets(&self.dataset, &cache)?;
+        let sets = eval::load_test_sets(&self.sequence, &cache)?;
         let names = self.env_names();
         if self.progress.baseline.is_none() {
             let row = self.evaluate(&sets, "eval (init)")?;
@@ -510,7 +513,8 @@ impl Trainer {
     }
 
     fn train_epoch(&mut self, env: usize, name: &str, epochs: usize) -> anyhow::Result<()> {
-        let stream = self.dataset.stream(Split::Train, name, self.size)?;
+        let (dataset, e) = self.sequence.env(env);
+        let stream = dataset.stream(Split::Train, &e.local, self.size)?;
         let total = stream.batch_count();
         let skip = self.progress.batch;
         let pb = bar(
@@ -563,6 +567,7 @@ impl Trainer {
             spec_hash: self.spec.hash(),
             spec: self.spec.clone(),
             environments: self.env_names(),
+            blocks: self.sequence.blocks(),
             evaluation,
             metrics,
             timings: self.progress.timings.clone(),
@@ -579,6 +584,21 @@ fn outcome_images(o: &StepOutcome) -> Option<usize> {
         StepOutcome::Trained { images } => Some(*images),
         StepOutcome::Skipped => None,
     }
+}
+
+/// Loads the run's initial model after checking the file is the one the spec recorded.
+fn load_init(model: &Model, init: &crate::run::InitWeights) -> anyhow::Result<()> {
+    let sha = crate::run::file_sha256(&init.path)?;
+    if sha != init.sha256 {
+        bail!(
+            "{} changed since the run was specified (SHA-256 {sha}, spec records {})",
+            init.path.display(),
+            init.sha256
+        );
+    }
+    model
+        .load(&init.path)
+        .with_context(|| format!("loading the initial model {}", init.path.display()))
 }
 
 /// Starts a new run in `dir` (which must not hold a run already) and trains it to the end.
