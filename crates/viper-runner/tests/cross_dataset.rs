@@ -74,6 +74,18 @@ fn fixture(dir: &Path) -> Fixture {
 }
 
 fn train(f: &Fixture, dir: &Path, datasets: &[&Path], out: &Path) -> Command {
+    train_as(f, dir, datasets, out, "gem", Path::new("quick"))
+}
+
+/// [`train`] with another aggregator and model profile (name or file).
+fn train_as(
+    f: &Fixture,
+    dir: &Path,
+    datasets: &[&Path],
+    out: &Path,
+    aggregator: &str,
+    profile: &Path,
+) -> Command {
     let mut cmd = viper();
     cmd.arg("train");
     for d in datasets {
@@ -83,7 +95,8 @@ fn train(f: &Fixture, dir: &Path, datasets: &[&Path], out: &Path) -> Command {
         .arg(&f.root)
         .arg("--method")
         .arg(&f.method)
-        .args(["--aggregator", "gem", "--profile", "quick", "--quiet"])
+        .args(["--aggregator", aggregator, "--quiet", "--profile"])
+        .arg(profile)
         .args(["--checkpoint-every", "1"])
         .arg("--cache-dir")
         .arg(dir.join("cache"))
@@ -211,4 +224,110 @@ fn mismatched_roots_and_a_repeated_dataset_are_clear_errors() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("appears twice"), "{err}");
+}
+
+/// A two-block, 16-wide DINOv2 profile (same topology as `dinov2-vits14`, tiny sizes).
+const TINY_DINO: &str = r#"
+name = "tiny-dino"
+backbone = "dinov2"
+input_height = 28
+input_width = 42
+descriptor_dim = 32
+mlp_hidden = 32
+netvlad_clusters = 4
+netvlad_normalize_input = true
+
+[vit]
+patch_size = 14
+embed_dim = 16
+depth = 2
+num_heads = 2
+ffn_hidden = 32
+ffn = "mlp"
+pos_grid = 37
+layer = 1
+facet = "value"
+"#;
+
+fn model_init(profile: &Path, aggregator: &str, seed: &str, out: &Path, fit: Option<&Path>) {
+    let mut cmd = viper();
+    cmd.args(["model", "init", "--aggregator", aggregator, "--seed", seed])
+        .arg("--profile")
+        .arg(profile)
+        .arg("--out")
+        .arg(out);
+    if let Some(dir) = fit {
+        cmd.arg("--fit-images").arg(dir);
+    }
+    ok(cmd.output().unwrap());
+}
+
+#[test]
+fn dinov2_rows_an_initial_model_is_used_by_content_and_anyloc_is_evaluated_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let f = fixture(dir);
+    let profile = dir.join("tiny-dino.toml");
+    std::fs::write(&profile, TINY_DINO).unwrap();
+    let images = f.root.join("nordland/train/spring_images_train/section1");
+
+    // AnyLoc (frozen backbone, fitted vocabulary): nothing to train, so every row after an
+    // environment is the before-training row and no step is taken.
+    let anyloc = dir.join("anyloc.safetensors");
+    model_init(&profile, "anyloc", "1", &anyloc, Some(&images));
+    let run = dir.join("anyloc-run");
+    ok(train_as(&f, dir, &[&f.nordland], &run, "anyloc", &profile)
+        .arg("--init")
+        .arg(&anyloc)
+        .output()
+        .unwrap());
+    let r = result(&run);
+    let baseline = &r["evaluation"]["baseline"];
+    assert!(r["evaluation"]["matrix"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|row| row == baseline));
+    assert!(r["timings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|t| t["steps"] == 0));
+    let sha = viper_runner::run::file_sha256(&anyloc).unwrap();
+    assert_eq!(r["spec"]["init"]["sha256"], sha.as_str());
+    // The given file is what is evaluated: another vocabulary (k-means seed 2, same backbone
+    // seed would differ too) gives other descriptors and another before-training row.
+    let other = dir.join("other.safetensors");
+    model_init(&profile, "anyloc", "2", &other, Some(&images));
+    let other_run = dir.join("other-run");
+    ok(
+        train_as(&f, dir, &[&f.nordland], &other_run, "anyloc", &profile)
+            .arg("--init")
+            .arg(&other)
+            .output()
+            .unwrap(),
+    );
+    assert_ne!(result(&other_run)["evaluation"]["baseline"], *baseline);
+
+    // DINOv2 + NetVLAD trains from its initial model; the run is tied to the file's contents.
+    let netvlad = dir.join("netvlad.safetensors");
+    model_init(&profile, "netvlad", "1", &netvlad, None);
+    let stopped = dir.join("netvlad-run");
+    ok(
+        train_as(&f, dir, &[&f.nordland], &stopped, "netvlad", &profile)
+            .arg("--init")
+            .arg(&netvlad)
+            .args(["--stop-after-steps", "2"])
+            .output()
+            .unwrap(),
+    );
+    model_init(&profile, "netvlad", "2", &netvlad, None);
+    let out = viper()
+        .args(["train", "--quiet", "--resume"])
+        .arg(&stopped)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("netvlad.safetensors changed since"), "{err}");
 }

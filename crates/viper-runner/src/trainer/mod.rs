@@ -492,6 +492,17 @@ impl Trainer {
         }
         while self.progress.env < names.len() {
             let env = self.progress.env;
+            if self.vars.is_empty() {
+                // Nothing to train (AnyLoc: frozen backbone, fixed vocabulary): every row is
+                // the before-training row, so skip the stream and the evaluations.
+                let row = self.progress.baseline.clone().unwrap_or_default();
+                self.log(&format!(
+                    "{}: no trainable variable, row = baseline",
+                    names[env]
+                ));
+                self.progress.finish_environment(&names[env], row, 0.0);
+                continue;
+            }
             if !self.progress.env_started {
                 self.begin_environment(env)?;
             }
