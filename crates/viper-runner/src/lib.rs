@@ -3,6 +3,7 @@
 //! * [`method`]: methods as data (memory, miner, triplet shape, regularizers, optimizer).
 //! * [`trainer`]: the one training loop for every method, evaluation, checkpoints and resume.
 //! * [`optim`]: SGD with momentum, PyTorch semantics (candle-nn's SGD has no momentum).
+//! * [`retrieval`]: a finished run's final model, top-1 retrieval on a test set (Fig. 3).
 //! * [`run`]: run identity and hash, run directory layout, `result.json` schema.
 //! * [`atomic`]: atomic file writes for results and checkpoints.
 //! * [`npy`]: 2-D float `.npy` matrices (descriptors, similarity, relevance) with clear errors.
@@ -12,5 +13,6 @@ pub mod atomic;
 pub mod method;
 pub mod npy;
 pub mod optim;
+pub mod retrieval;
 pub mod run;
 pub mod trainer;
