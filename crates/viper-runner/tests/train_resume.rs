@@ -181,7 +181,7 @@ fn a_diverging_run_stops_with_a_clear_error_and_keeps_a_finite_checkpoint() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let (root, spec) = fixture(dir);
-    // lr = 1e30 blows the weights up on the first step.
+    // lr = 1e30 blows the weights up on the first step; the next forward pass is not finite.
     let method =
         include_str!("../../../configs/methods/finetune.toml").replace("lr = 0.002", "lr = 1.0e30");
     std::fs::write(dir.join("method.toml"), method).unwrap();
@@ -194,22 +194,55 @@ fn a_diverging_run_stops_with_a_clear_error_and_keeps_a_finite_checkpoint() {
         "{err}"
     );
     assert!(!run.join("result.json").exists());
-    // Whatever checkpoint exists holds finite parameters only.
+    // The error names the step that diverged; with a checkpoint after every step, the kept
+    // checkpoint is the one of the step before, untouched by the failing step, and finite.
+    let failed_step: u64 = err
+        .split(" step ")
+        .nth(1)
+        .and_then(|rest| rest.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no step number in {err}"));
+    assert!(
+        failed_step >= 2,
+        "diverged at step {failed_step}: no step before it to keep"
+    );
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("checkpoint").join("state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        state["progress"]["global_step"].as_u64(),
+        Some(failed_step - 1),
+        "{state}"
+    );
     let model = run.join("checkpoint").join("model.safetensors");
-    if model.exists() {
-        let tensors = candle_core::safetensors::load(&model, &candle_core::Device::Cpu).unwrap();
-        for (name, t) in tensors {
-            let sum: f32 = t
-                .to_dtype(candle_core::DType::F32)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar()
-                .unwrap();
-            assert!(
-                sum.is_finite(),
-                "{name} is not finite in the kept checkpoint"
-            );
-        }
+    let tensors = candle_core::safetensors::load(&model, &candle_core::Device::Cpu).unwrap();
+    assert!(!tensors.is_empty());
+    for (name, t) in tensors {
+        let sum: f32 = t
+            .to_dtype(candle_core::DType::F32)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(
+            sum.is_finite(),
+            "{name} is not finite in the kept checkpoint"
+        );
     }
+    // Resuming from the kept checkpoint replays the same failing step: the state is complete.
+    let again = viper()
+        .arg("train")
+        .arg("--resume")
+        .arg(&run)
+        .arg("--quiet")
+        .output()
+        .unwrap();
+    assert_eq!(again.status.code(), Some(2));
+    let err_again = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        err_again.contains(&format!(" step {failed_step} ")),
+        "first: {err}\nresumed: {err_again}"
+    );
 }
