@@ -55,6 +55,10 @@ pub struct Args {
     /// Untimed warm-up steps.
     #[arg(long, default_value_t = 1)]
     warmup: usize,
+    /// Time a real training step of this model profile instead (paper, cpu, quick or a TOML
+    /// path): GeM and NetVLAD, 12 and 28 images; `--batch/--height/--width/--impl` are ignored.
+    #[arg(long)]
+    profile: Option<String>,
 }
 
 struct Layer {
@@ -125,7 +129,7 @@ fn process_cpu_seconds() -> Option<f64> {
     Some(ticks / 100.0) // USER_HZ is 100 on Linux
 }
 
-fn median(v: &mut [f64]) -> f64 {
+pub(crate) fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     let n = v.len();
     if n % 2 == 1 {
@@ -147,6 +151,9 @@ pub fn run(args: Args) -> Result<()> {
         .num_threads(args.threads)
         .build_global()
         .context("building the rayon pool")?;
+    if let Some(profile) = &args.profile {
+        return crate::bench_step::run(profile, args.threads, args.steps, args.warmup);
+    }
 
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let layers = build(&mut rng)?;

@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_step;
 mod bench_table;
 mod bench_train;
 mod cells;
