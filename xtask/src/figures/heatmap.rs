@@ -48,6 +48,7 @@ impl Heatmap<'_> {
         let mut chart = ChartBuilder::on(root)
             .caption(self.title, (SANS, 17))
             .margin_top(8)
+            .margin_left(8)
             .margin_right(RIGHT)
             .x_label_area_size(BOTTOM - 20)
             .y_label_area_size(self.left())

@@ -231,6 +231,7 @@ pub fn run(args: FigureArgs) -> anyhow::Result<()> {
     let datasets: std::collections::BTreeSet<&str> =
         runs.iter().map(|r| r.dataset.as_str()).collect();
     let mut skipped = Vec::new();
+    let mut failed = Vec::new();
     for dataset in datasets {
         if draw_fig4(&out, &runs, dataset)? {
             written += 1;
@@ -240,9 +241,12 @@ pub fn run(args: FigureArgs) -> anyhow::Result<()> {
                 runs_dir.join(dataset).display()
             ));
         }
-        match draw_fig3(&out, &runs, dataset, &runs_dir)? {
-            Ok(_) => written += 1,
-            Err(why) => skipped.push(why),
+        // A run that cannot be used (no model, other data) fails this figure only: the other
+        // datasets' figures are still drawn, and the task fails at the end.
+        match draw_fig3(&out, &runs, dataset, &runs_dir) {
+            Ok(Ok(_)) => written += 1,
+            Ok(Err(why)) => skipped.push(why),
+            Err(e) => failed.push(format!("fig3-{dataset}: {e:#}")),
         }
     }
     for why in &skipped {
@@ -256,5 +260,30 @@ pub fn run(args: FigureArgs) -> anyhow::Result<()> {
         out.display(),
         start.elapsed().as_secs_f64()
     );
+    if !failed.is_empty() {
+        anyhow::bail!(
+            "{} figure(s) failed:\n  {}",
+            failed.len(),
+            failed.join("\n  ")
+        );
+    }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fig3_names_the_missing_run_instead_of_failing() {
+        let dir = tempfile::tempdir().unwrap();
+        let why = draw_fig3(dir.path(), &[], "nordland", Path::new("/runs/quick"))
+            .unwrap()
+            .unwrap_err();
+        assert!(
+            why.contains("no finished viper run (gem, seed 0) in /runs/quick/nordland"),
+            "{why}"
+        );
+        assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
+    }
 }
