@@ -64,7 +64,8 @@ pub const TABLE3: &[(&str, &str, &str, &str)] = &[
     ("Distillation", "gem", "PKD (VIPeR)", "viper"),
 ];
 
-fn display_name(dataset: &str) -> String {
+/// Column heading of a dataset (`TartanAir`, `Nordland`, `RobotCar`).
+pub fn display_name(dataset: &str) -> String {
     match dataset {
         "tartanair" => "TartanAir".into(),
         "nordland" => "Nordland".into(),

@@ -129,6 +129,18 @@ pub fn shell_line(cmd: &Command) -> String {
 }
 
 impl Runner {
+    /// The profile as a directory name: a built-in name as is, a profile file by its stem
+    /// (`/x/tiny-dino.toml` → `tiny-dino`), so run directories stay under `target/viper`.
+    pub fn profile_tag(&self) -> String {
+        let path = Path::new(&self.profile);
+        match path.file_stem() {
+            Some(stem) if path.extension().is_some() || path.components().count() > 1 => {
+                stem.to_string_lossy().into_owned()
+            }
+            _ => self.profile.clone(),
+        }
+    }
+
     /// The run spec of a cell (what `viper train` will record).
     pub fn spec(&self, cell: &Cell) -> anyhow::Result<RunSpec> {
         Ok(RunSpec {
@@ -156,7 +168,7 @@ impl Runner {
         let hash = self.spec(cell)?.hash();
         Ok(output_dir()
             .join("runs")
-            .join(&self.profile)
+            .join(self.profile_tag())
             .join(&cell.name)
             .join(format!(
                 "{}-{}-s{}-{}",
@@ -201,7 +213,7 @@ impl Runner {
         }
         let cache = output_dir()
             .join("cache")
-            .join(&self.profile)
+            .join(self.profile_tag())
             .join(&cell.name);
         if !RunDir::new(&dir).spec().exists() {
             cmd.arg("--cache-dir").arg(cache);
@@ -295,6 +307,20 @@ impl Runner {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn profile_files_become_their_stem_in_run_directories() {
+        let runner = |p: &str| Runner {
+            viper: "viper".into(),
+            data_root: "/data".into(),
+            profile: p.into(),
+            jobs: 1,
+        };
+        assert_eq!(runner("quick").profile_tag(), "quick");
+        assert_eq!(runner("dinov2-vits14").profile_tag(), "dinov2-vits14");
+        assert_eq!(runner("/x/tiny-dino.toml").profile_tag(), "tiny-dino");
+        assert_eq!(runner("profiles/mine.toml").profile_tag(), "mine");
+    }
 
     #[test]
     fn shell_line_quotes_only_what_needs_it() {

@@ -7,6 +7,7 @@ mod bench_step;
 mod bench_table;
 mod bench_train;
 mod cells;
+mod cross_dataset;
 mod figures;
 mod table;
 
@@ -25,6 +26,8 @@ enum Task {
     BenchTable(bench_table::TableArgs),
     /// Table III: the ablation variants of VIPeR (mining, memory, distillation).
     Ablation(bench_table::TableArgs),
+    /// Table II: VIPeR (NetVLAD) per dataset vs across datasets (+ DINOv2 rows given weights).
+    CrossDataset(cross_dataset::CrossArgs),
     /// Figures from finished runs: evaluation-matrix heatmaps and Fig. 4 (PNG, plotters).
     Figures(figures::FigureArgs),
 }
@@ -45,6 +48,7 @@ fn main() -> anyhow::Result<()> {
             "table3",
         )
         .map(|_| ()),
+        Task::CrossDataset(args) => cross_dataset::run(args).map(|_| ()),
         Task::Figures(args) => figures::run(args),
         Task::BenchTrain(args) => bench_train::run(args),
     }
