@@ -346,6 +346,17 @@ pub fn run(args: CrossArgs) -> anyhow::Result<Table> {
     };
     let table = render(&rows, &t.datasets, &|r, d| value(&rows[r], d));
     println!("{}", table.markdown());
+    println!(
+        "S.D.M.S: one run per dataset (the Table I run). M.D.M.S: one run across {} in this \
+         order; its AP for a dataset is the mean of P[i][j] over i ≥ j within that dataset's \
+         environments (its diagonal block of the {t_all}×{t_all} evaluation matrix).\n",
+        t.datasets
+            .iter()
+            .map(|d| display_name(d))
+            .collect::<Vec<_>>()
+            .join(" → "),
+        t_all = mdms_envs(&results, &cell_list).map_or("T".to_string(), |n| n.to_string()),
+    );
     if let Some(n) = &note {
         println!("{n}\n");
     }
@@ -358,6 +369,16 @@ pub fn run(args: CrossArgs) -> anyhow::Result<Table> {
         eprintln!("warning: some cells have no finished run (shown as —)");
     }
     Ok(table)
+}
+
+/// Environment count of the first finished multi-dataset run, for the footnote.
+fn mdms_envs(results: &[Option<RunResult>], cells: &[(usize, Cell)]) -> Option<usize> {
+    cells
+        .iter()
+        .zip(results)
+        .find(|((_, c), r)| !c.more_datasets.is_empty() && r.is_some())
+        .and_then(|(_, r)| r.as_ref())
+        .map(|r| r.environments.len())
 }
 
 /// Reused runs are matched by config hash, which does not cover the source code: say which
