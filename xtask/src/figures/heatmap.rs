@@ -1,4 +1,4 @@
-//! The evaluation matrix of one run as a heatmap: rows = "before training" then "after <env>",
+//! The evaluation matrix of one run as a heatmap: rows = "before training" then "after `<env>`",
 //! columns = the environment evaluated on, each cell coloured by R@100P and labelled with it.
 
 use plotters::coord::Shift;
