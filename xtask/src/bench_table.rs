@@ -36,6 +36,53 @@ pub struct TableArgs {
     pub collect: bool,
 }
 
+/// What every table task resolves before it plans cells: the `viper` binary (built unless only
+/// collecting), the data root (the synthetic worlds, generated once, without `--data-root`) and
+/// the spec of each dataset name.
+pub struct TableSetup {
+    /// The `viper` binary.
+    pub viper: PathBuf,
+    /// Root of the datasets the cells read.
+    pub data_root: PathBuf,
+    /// `datasets-spec/` when the worlds are synthetic (they come with their own specs: same
+    /// rules, size limits scaled down); `None` for real datasets, named as given.
+    synthetic_specs: Option<PathBuf>,
+}
+
+impl TableSetup {
+    /// Resolves the binary and the data root of `args`.
+    pub fn new(args: &TableArgs) -> anyhow::Result<Self> {
+        let workspace = cells::workspace_root();
+        let viper = if args.collect {
+            workspace.join("target/release/viper")
+        } else {
+            cells::build_viper(&workspace)?
+        };
+        let data_root = match &args.data_root {
+            Some(d) => d.clone(),
+            None if args.collect => cells::output_dir().join("worlds").join(&args.profile),
+            None => cells::ensure_worlds(&viper, &args.profile)?,
+        };
+        let synthetic_specs = args
+            .data_root
+            .is_none()
+            .then(|| workspace.join("datasets-spec"));
+        Ok(Self {
+            viper,
+            data_root,
+            synthetic_specs,
+        })
+    }
+
+    /// The dataset spec a cell on dataset `d` uses.
+    pub fn spec_of(&self, d: &str) -> String {
+        match &self.synthetic_specs {
+            Some(dir) => dir.join(format!("synth-{d}.toml")).display().to_string(),
+            None => d.to_string(),
+        }
+    }
+}
+
 /// Table I rows: (aggregator label, aggregator, method label, method).
 pub const TABLE1: &[(&str, &str, &str, &str)] = &[
     ("GeM", "gem", "Finetune", "finetune"),
@@ -143,33 +190,10 @@ pub fn run_table(
     if args.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
-    let workspace = cells::workspace_root();
-    let workspace_specs = workspace.join("datasets-spec");
-    let viper = if args.collect {
-        workspace.join("target/release/viper")
-    } else {
-        cells::build_viper(&workspace)?
-    };
-    let data_root = match &args.data_root {
-        Some(d) => d.clone(),
-        None if args.collect => cells::output_dir().join("worlds").join(&args.profile),
-        None => cells::ensure_worlds(&viper, &args.profile)?,
-    };
-    // The synthetic worlds come with their own specs (same rules, size limits scaled down).
-    let synthetic = args.data_root.is_none();
-    let spec_of = |d: &str| -> String {
-        if synthetic {
-            workspace_specs
-                .join(format!("synth-{d}.toml"))
-                .display()
-                .to_string()
-        } else {
-            d.to_string()
-        }
-    };
+    let setup = TableSetup::new(args)?;
     let runner = Runner {
-        viper,
-        data_root,
+        viper: setup.viper.clone(),
+        data_root: setup.data_root.clone(),
         profile: args.profile.clone(),
         jobs: args.jobs,
     };
@@ -183,7 +207,7 @@ pub fn run_table(
                 index.entry(key).or_insert_with(|| {
                     cells.push(Cell {
                         name: d.clone(),
-                        dataset: spec_of(d),
+                        dataset: setup.spec_of(d),
                         method: method.to_string(),
                         aggregator: agg.to_string(),
                         seed,

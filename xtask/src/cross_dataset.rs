@@ -21,7 +21,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 use viper_runner::run::{InitWeights, RunResult};
 
-use crate::bench_table::{display_name, TableArgs};
+use crate::bench_table::{display_name, TableArgs, TableSetup};
 use crate::cells::{self, Cell, Runner};
 use crate::table::{Row, Stat, Table};
 
@@ -156,33 +156,11 @@ pub fn run(args: CrossArgs) -> anyhow::Result<Table> {
     if t.datasets.len() < 2 {
         bail!("cross-dataset training needs at least two --datasets");
     }
-    let workspace = cells::workspace_root();
-    let viper = if t.collect {
-        workspace.join("target/release/viper")
-    } else {
-        cells::build_viper(&workspace)?
-    };
-    let data_root = match &t.data_root {
-        Some(d) => d.clone(),
-        None if t.collect => cells::output_dir().join("worlds").join(&t.profile),
-        None => cells::ensure_worlds(&viper, &t.profile)?,
-    };
-    let specs: Vec<String> = t
-        .datasets
-        .iter()
-        .map(|d| match &t.data_root {
-            // The synthetic worlds come with their own specs (same rules, sizes scaled down).
-            None => workspace
-                .join("datasets-spec")
-                .join(format!("synth-{d}.toml"))
-                .display()
-                .to_string(),
-            Some(_) => d.clone(),
-        })
-        .collect();
+    let setup = TableSetup::new(t)?;
+    let specs: Vec<String> = t.datasets.iter().map(|d| setup.spec_of(d)).collect();
     let runner_for = |profile: &str| Runner {
-        viper: viper.clone(),
-        data_root: data_root.clone(),
+        viper: setup.viper.clone(),
+        data_root: setup.data_root.clone(),
         profile: profile.to_string(),
         jobs: t.jobs,
     };
@@ -265,7 +243,7 @@ pub fn run(args: CrossArgs) -> anyhow::Result<Table> {
         }
     }
     if let Some(backbone) = &args.dinov2 {
-        let model = dino_netvlad_init(&viper, backbone, &args.dinov2_profile)?;
+        let model = dino_netvlad_init(&setup.viper, backbone, &args.dinov2_profile)?;
         let init = Some(InitWeights::of(&model)?);
         let cells = per_dataset(&mut add, 1, "viper", "netvlad", &init);
         rows.push(PlannedRow {
