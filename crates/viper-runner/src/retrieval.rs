@@ -14,10 +14,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
 use viper_datasets::{ChwImage, Dataset, DatasetSpec, Frame, FrameGeometry, RelevanceRule, Split};
-use viper_models::{AggregatorKind, Mode, Model, ModelProfile};
+use viper_models::{AggregatorKind, Model, ModelProfile};
 
 use crate::run::{RunDir, RunSpec};
-use crate::trainer::l2_normalize;
 
 /// A run's final model with the dataset it was trained on.
 pub struct FinalModel {
@@ -87,20 +86,8 @@ impl FinalModel {
     /// L2-normalised descriptors (N×d) of the test frames of `env`, in served order
     /// ([`Dataset::frames`] with [`Split::Test`]), computed as the evaluation computes them.
     pub fn test_descriptors(&self, env: &str) -> anyhow::Result<Tensor> {
-        let device = self.model.device();
-        let size = self.size;
-        let mut parts = Vec::new();
-        for batch in self.dataset.stream(Split::Test, env, size)? {
-            let batch = batch?;
-            let images = Tensor::from_vec(
-                batch.images,
-                (batch.frames.len(), 3, size[0], size[1]),
-                device,
-            )?;
-            parts.push(self.model.forward(&images, Mode::Eval)?.detach());
-        }
-        anyhow::ensure!(!parts.is_empty(), "environment {env} has no test frames");
-        Ok(l2_normalize(&Tensor::cat(&parts, 0)?)?)
+        let quiet = indicatif::ProgressBar::hidden();
+        crate::trainer::eval::describe(&self.model, &self.dataset, env, self.size, &quiet)
     }
 
     /// The top-1 database frame of every test query of `env` (see [`top1`]).

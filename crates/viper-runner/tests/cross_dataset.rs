@@ -4,11 +4,10 @@
 //! resumed reproduces the uninterrupted run.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Output};
 
-fn viper() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_viper"))
-}
+mod common;
+use common::{quick_worlds, viper};
 
 struct Fixture {
     root: PathBuf,
@@ -19,15 +18,7 @@ struct Fixture {
 
 /// Quick worlds; two-environment Nordland and RobotCar specs; VIPeR with SI for RMAS (fast).
 fn fixture(dir: &Path) -> Fixture {
-    let root = dir.join("worlds");
-    let status = viper()
-        .args(["synth", "--profile", "quick", "--out"])
-        .arg(&root)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success());
+    let root = quick_worlds(dir);
     let edit = |text: &str, from: &[&str], to: &[&str], file: &str| {
         let mut out = text.to_string();
         for (f, t) in from.iter().zip(to) {

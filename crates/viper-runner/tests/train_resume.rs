@@ -5,21 +5,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn viper() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_viper"))
-}
+mod common;
+use common::{quick_worlds, viper};
 
 /// Quick worlds and a Nordland spec with short epochs, shared by the tests of this file.
 fn fixture(dir: &Path) -> (PathBuf, PathBuf) {
-    let root = dir.join("worlds");
-    let status = viper()
-        .args(["synth", "--profile", "quick", "--out"])
-        .arg(&root)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success());
+    let root = quick_worlds(dir);
     let spec = include_str!("../../../datasets-spec/nordland.toml")
         .replace("epochs = [3, 3, 3, 3]", "epochs = [2, 1, 1, 1]");
     assert!(

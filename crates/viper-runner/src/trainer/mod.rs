@@ -17,7 +17,7 @@
 //! and RNG state, position in the stream), so `--resume` continues with identical numbers.
 
 mod checkpoint;
-mod eval;
+pub(crate) mod eval;
 mod frames;
 mod loss;
 mod sequence;
