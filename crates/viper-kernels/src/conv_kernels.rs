@@ -5,6 +5,7 @@
 //! `r0..r1` has `nt = (r1 - r0)·W_out` pixels and its im2col matrix is `[K, nt]`, row-major.
 //! Tiles keep that matrix in L2 instead of materialising it for the whole image.
 
+use crate::winograd;
 use candle_core::WithDType;
 use rayon::prelude::*;
 
@@ -15,17 +16,28 @@ const MIN_TILE_PIXELS: usize = 1024;
 
 /// Shape of one convolution (dilation 1, one group).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) struct ConvGeom {
+pub struct ConvGeom {
+    /// Images.
     pub batch: usize,
+    /// Input channels.
     pub c_in: usize,
+    /// Input height.
     pub h: usize,
+    /// Input width.
     pub w: usize,
+    /// Output channels.
     pub c_out: usize,
+    /// Kernel height.
     pub kh: usize,
+    /// Kernel width.
     pub kw: usize,
+    /// Stride (both axes).
     pub stride: usize,
+    /// Zero padding (every side).
     pub pad: usize,
+    /// Output height.
     pub ho: usize,
+    /// Output width.
     pub wo: usize,
 }
 
@@ -202,7 +214,7 @@ fn col2im_add<T: WithDType>(
 /// # Safety
 /// Every index the strides address must lie inside the allocations behind the pointers.
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_into<T: WithDType>(
+pub(crate) unsafe fn gemm_into<T: WithDType>(
     (m, n, k): (usize, usize, usize),
     dst: *mut T,
     dst_rs: usize,
@@ -258,7 +270,7 @@ impl<T> Default for Scratch<T> {
 /// How a batch is split: `per_unit` images per work unit (several small images are packed into
 /// one GEMM so that its `n` stays large), units spread over rayon when there are enough of
 /// them, otherwise run in turn with a parallel GEMM.
-fn plan(g: &ConvGeom) -> (usize, bool, gemm::Parallelism) {
+pub(crate) fn plan(g: &ConvGeom) -> (usize, bool, gemm::Parallelism) {
     let threads = rayon::current_num_threads().max(1);
     let hw = g.ho * g.wo;
     let per_unit = if hw == 0 || hw >= MIN_TILE_PIXELS {
@@ -404,6 +416,11 @@ fn grad_input_unit<T: WithDType>(
     let (k, hw) = (g.k(), g.ho * g.wo);
     let imgs = dy.len() / g.out_image();
     let zero = T::from_f64(0.0);
+    if !g.is_pointwise() {
+        // Written before col2im reads it: adding into never-touched zero pages costs a
+        // copy-on-write fault and a TLB shootdown per page (6 % of a VGG step in `perf`).
+        dx.fill(zero);
+    }
     if imgs == 1 {
         for (r0, r1) in g.tiles() {
             let nt = (r1 - r0) * g.wo;
@@ -521,7 +538,37 @@ fn grad_weight_unit<T: WithDType>(
 }
 
 /// Forward convolution of a whole batch; with `bias_relu` the result is `relu(conv + b)`.
-pub(crate) fn conv_forward<T: WithDType>(
+/// 3×3 stride-1 pad-1 convolutions with enough channels run on Winograd F(2×2, 3×3).
+pub fn conv_forward<T: WithDType>(
+    g: &ConvGeom,
+    x: &[T],
+    wt: &[T],
+    bias_relu: Option<&[T]>,
+) -> Vec<T> {
+    if winograd::applies(g) {
+        return winograd::forward(g, x, wt, bias_relu);
+    }
+    im2col_forward(g, x, wt, bias_relu)
+}
+
+/// Gradient of the loss with respect to the input.
+pub fn conv_grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], wt: &[T]) -> Vec<T> {
+    if winograd::applies(g) {
+        return winograd::grad_input(g, dy, wt);
+    }
+    im2col_grad_input(g, dy, wt)
+}
+
+/// Gradient of the loss with respect to the kernel, summed over the batch.
+pub fn conv_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) -> Vec<T> {
+    if winograd::applies(g) {
+        return winograd::grad_weight(g, x, dy);
+    }
+    im2col_grad_weight(g, x, dy)
+}
+
+/// [`conv_forward`] on im2col + GEMM, for every shape.
+pub(crate) fn im2col_forward<T: WithDType>(
     g: &ConvGeom,
     x: &[T],
     wt: &[T],
@@ -548,8 +595,8 @@ pub(crate) fn conv_forward<T: WithDType>(
     y
 }
 
-/// Gradient of the loss with respect to the input.
-pub(crate) fn conv_grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], wt: &[T]) -> Vec<T> {
+/// [`conv_grad_input`] on GEMM + col2im, for every shape.
+pub(crate) fn im2col_grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], wt: &[T]) -> Vec<T> {
     let mut dx = vec![T::from_f64(0.0); g.batch * g.in_image()];
     if g.in_image() == 0 || g.out_image() == 0 {
         return dx;
@@ -571,8 +618,8 @@ pub(crate) fn conv_grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], wt: &[T]) ->
     dx
 }
 
-/// Gradient of the loss with respect to the kernel, summed over the batch.
-pub(crate) fn conv_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) -> Vec<T> {
+/// [`conv_grad_weight`] on im2col + GEMM, for every shape.
+pub(crate) fn im2col_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) -> Vec<T> {
     let len = g.c_out * g.k();
     let zero = T::from_f64(0.0);
     if g.in_image() == 0 || g.out_image() == 0 {

@@ -22,6 +22,7 @@ mod conv;
 mod conv_kernels;
 mod pool;
 mod storage;
+mod winograd;
 
 pub use conv::ConvParams;
 
@@ -115,6 +116,13 @@ fn max_pool2x2_reshape(x: &Tensor) -> Result<Tensor> {
         .narrow(3, 0, w / 2 * 2)?
         .contiguous()?;
     x.reshape((b, c, h / 2, 2, w / 2, 2))?.max(5)?.max(3)
+}
+
+#[doc(hidden)]
+/// The slice-level convolution kernels, exposed for the per-layer benchmark
+/// (`cargo run --release -p viper-kernels --example layer_times`).
+pub mod raw {
+    pub use crate::conv_kernels::{conv_forward, conv_grad_input, conv_grad_weight, ConvGeom};
 }
 
 #[doc(hidden)]

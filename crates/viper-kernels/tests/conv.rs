@@ -9,10 +9,13 @@ use viper_kernels::{conv2d, reference, ConvParams};
 
 /// (batch, c_in, c_out, h, w, k, stride, padding): odd sizes, batch 1, channels not a multiple
 /// of 8, strides 1 and 2, 1×1 and 5×5 kernels.
-/// (batch, c_in, c_out, h, w, k, stride, padding)
 type Case = (usize, usize, usize, usize, usize, usize, usize, usize);
 
 const CASES: &[Case] = &[
+    // 3×3 stride 1 pad 1 with ≥ 16 channels runs on Winograd F(2×2, 3×3): odd sizes, one
+    // column, batch 1
+    (2, 17, 19, 7, 9, 3, 1, 1),
+    (1, 16, 21, 5, 1, 3, 1, 1),
     (1, 3, 5, 7, 9, 3, 1, 1),
     (2, 5, 7, 6, 5, 3, 1, 1),
     (2, 4, 3, 9, 8, 3, 2, 1),
@@ -134,7 +137,7 @@ fn gradients_match_candle_f64() -> Result<()> {
 
 #[test]
 fn gradients_match_finite_differences_f64() -> Result<()> {
-    for (seed, case) in CASES.iter().enumerate().take(6) {
+    for (seed, case) in CASES.iter().enumerate().take(8) {
         let (x, w, b) = inputs(300 + seed as u64, case, DType::F64)?;
         let p = params(case);
         let y0 = conv2d(&x, &w, Some(&b), p)?;
@@ -180,8 +183,15 @@ fn shape_errors_are_reported_not_panics() -> Result<()> {
 
 #[test]
 fn thread_count_does_not_change_results() -> Result<()> {
-    // 1 thread, and 3 threads for a batch of 4 (uneven split, grouped small images)
-    let case = (4, 5, 6, 9, 7, 3, 1, 1);
+    // 1 thread, and 3 threads for a batch of 4 (uneven split, grouped small images), on
+    // im2col and on Winograd
+    for case in [(4, 5, 6, 9, 7, 3, 1, 1), (4, 16, 17, 9, 7, 3, 1, 1)] {
+        thread_count_check(case)?;
+    }
+    Ok(())
+}
+
+fn thread_count_check(case: Case) -> Result<()> {
     let (x, w, b) = inputs(500, &case, DType::F64)?;
     let run = |threads: usize| -> Result<Vec<Tensor>> {
         let pool = rayon::ThreadPoolBuilder::new()
@@ -201,7 +211,7 @@ fn thread_count_does_not_change_results() -> Result<()> {
     let reference = run(2)?;
     for threads in [1, 3] {
         for (a, e) in run(threads)?.iter().zip(&reference) {
-            assert!(rel_err(a, e)? < 1e-12, "{threads} threads");
+            assert!(rel_err(a, e)? < 1e-12, "{case:?}: {threads} threads");
         }
     }
     Ok(())
@@ -236,8 +246,14 @@ fn fused_conv_bias_relu_matches_candle_with_gradients() -> Result<()> {
 fn repeated_runs_give_bit_identical_gradients() -> Result<()> {
     // Training is reproducible only if a fixed thread count gives the same bits every time:
     // the weight gradient is a sum over images spread across the pool, so its grouping must
-    // not follow rayon's work stealing.
-    let case = (64, 3, 4, 24, 24, 3, 1, 1);
+    // not follow rayon's work stealing. Checked on im2col and on Winograd.
+    for case in [(64, 3, 4, 24, 24, 3, 1, 1), (16, 16, 16, 12, 12, 3, 1, 1)] {
+        bit_identical_check(case)?;
+    }
+    Ok(())
+}
+
+fn bit_identical_check(case: Case) -> Result<()> {
     let (x, w, b) = inputs(501, &case, DType::F32)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(4)
@@ -257,7 +273,7 @@ fn repeated_runs_give_bit_identical_gradients() -> Result<()> {
             .iter()
             .zip(&again)
             .all(|(a, b)| a.to_bits() == b.to_bits());
-        assert!(same, "run {run} differs from run 0");
+        assert!(same, "{case:?}: run {run} differs from run 0");
     }
     Ok(())
 }

@@ -1,0 +1,658 @@
+//! Winograd F(2×2, 3×3) for the 3×3, stride-1, pad-1 convolutions of VGG: each 2×2 output
+//! tile is `Aᵀ[(G g Gᵀ) ⊙ (Bᵀ d B)]A` over its 4×4 input patch `d`, so the channel
+//! contraction becomes 16 GEMMs (one per transform position ξ) with 2.25× fewer
+//! multiply-adds than im2col (Lavin & Gray, "Fast Algorithms for Convolutional Neural
+//! Networks", 2016). F(2×2, 3×3) only uses the constants 0, ±1 and ½, so it rounds about like
+//! a direct convolution; larger tiles would not.
+//!
+//! The backward passes are the same algorithm run backwards:
+//! * input gradient: a stride-1 pad-1 3×3 convolution of `dy` with the spatially flipped,
+//!   transposed kernel, i.e. this forward again;
+//! * weight gradient: `dU_ξ = Σ_tiles dM_ξ · V_ξᵀ` with `dM = A dY Aᵀ` the adjoint of the
+//!   output transform, then `dg = Gᵀ dU G`, the adjoint of the filter transform.
+//!
+//! Layouts: `U` is `[16][C_out][C_in]`; a block of `nb` tiles has `V` `[16][C_in][nb]` and `M`
+//! `[16][C_out][nb]`, so every GEMM reads and writes contiguous row-major matrices. Tiles are
+//! numbered image by image, then row by row; a block is a range of those numbers, small enough
+//! that its `V` and `M` stay in L2 while the 16 GEMMs run.
+
+use crate::conv_kernels::{gemm_into, plan, ConvGeom};
+use candle_core::WithDType;
+use rayon::prelude::*;
+
+/// Budget for one block's `V` + `M` (elements): 1.5 MiB of f32, within a 2 MiB L2.
+const BLOCK_ELEMS: usize = 3 << 17;
+/// Fewest tiles in a block, so each GEMM's `n` stays large enough to be efficient.
+const MIN_BLOCK_TILES: usize = 64;
+/// Below this many input or output channels the transforms cost more than the GEMMs save.
+const MIN_CHANNELS: usize = 16;
+
+/// Whether [`forward`] and [`grad_weight`] handle this convolution.
+pub(crate) fn applies(g: &ConvGeom) -> bool {
+    g.kh == 3
+        && g.kw == 3
+        && g.stride == 1
+        && g.pad == 1
+        && g.c_in >= MIN_CHANNELS
+        && g.c_out >= MIN_CHANNELS
+}
+
+/// Tile grid of one image and the tile-range blocks of a unit of `imgs` images.
+#[derive(Clone, Copy)]
+struct Tiling {
+    th: usize,
+    tw: usize,
+    block: usize,
+}
+
+impl Tiling {
+    fn new(g: &ConvGeom, channels: usize) -> Tiling {
+        let block = (BLOCK_ELEMS / (16 * channels.max(1))).max(MIN_BLOCK_TILES);
+        Tiling {
+            th: g.ho.div_ceil(2),
+            tw: g.wo.div_ceil(2),
+            block,
+        }
+    }
+    fn per_image(&self) -> usize {
+        self.th * self.tw
+    }
+    fn blocks(&self, imgs: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+        let total = imgs * self.per_image();
+        (0..total)
+            .step_by(self.block)
+            .map(move |t0| (t0, (t0 + self.block).min(total)))
+    }
+}
+
+/// `G g Gᵀ` of every (c_out, c_in) kernel, as `[16][C_out][C_in]`.
+fn filter_transform<T: WithDType>(w: &[T], c_out: usize, c_in: usize) -> Vec<T> {
+    let (zero, half) = (T::from_f64(0.0), T::from_f64(0.5));
+    let n = c_out * c_in;
+    let mut u = vec![zero; 16 * n];
+    // G rows: (1,0,0), ½(1,1,1), ½(1,−1,1), (0,0,1)
+    let g_rows = |a: T, b: T, c: T| [a, half * (a + b + c), half * (a - b + c), c];
+    for (p, k) in w.chunks_exact(9).enumerate() {
+        // columns of G·g (4×3), then G·(G·g)ᵀ
+        let cols: [[T; 4]; 3] = std::array::from_fn(|j| g_rows(k[j], k[3 + j], k[6 + j]));
+        for a in 0..4 {
+            let row = g_rows(cols[0][a], cols[1][a], cols[2][a]);
+            for (b, &val) in row.iter().enumerate() {
+                u[(4 * a + b) * n + p] = val;
+            }
+        }
+    }
+    u
+}
+
+/// `Gᵀ dU G`: the adjoint of [`filter_transform`], back to `[C_out, C_in, 3, 3]`.
+fn filter_transform_adjoint<T: WithDType>(du: &[T], c_out: usize, c_in: usize) -> Vec<T> {
+    let (zero, half) = (T::from_f64(0.0), T::from_f64(0.5));
+    let n = c_out * c_in;
+    // Gᵀ applied to a 4-vector: (v0 + ½(v1 + v2), ½(v1 − v2), ½(v1 + v2) + v3)
+    let gt = |v: [T; 4]| {
+        let (s, d) = (half * (v[1] + v[2]), half * (v[1] - v[2]));
+        [v[0] + s, d, s + v[3]]
+    };
+    let mut w = vec![zero; 9 * n];
+    for (p, k) in w.chunks_exact_mut(9).enumerate() {
+        let at = |a: usize, b: usize| du[(4 * a + b) * n + p];
+        // rows of Gᵀ·dU (3×4), then (Gᵀ·dU)·G
+        let cols: [[T; 3]; 4] =
+            std::array::from_fn(|b| gt([at(0, b), at(1, b), at(2, b), at(3, b)]));
+        for i in 0..3 {
+            let row = gt([cols[0][i], cols[1][i], cols[2][i], cols[3][i]]);
+            k[3 * i..3 * i + 3].copy_from_slice(&row);
+        }
+    }
+    w
+}
+
+/// A run of tiles inside one tile row: image `j`, tile row `ty`, tile columns `tx0..tx1`,
+/// and the position of its first tile in the block.
+struct RowRun {
+    j: usize,
+    ty: usize,
+    tx0: usize,
+    tx1: usize,
+    at: usize,
+}
+
+/// The tile-row runs that make up tiles `t0..t1` of a unit, in tile order.
+fn row_runs(tiling: &Tiling, (t0, t1): (usize, usize)) -> impl Iterator<Item = RowRun> + '_ {
+    let tw = tiling.tw;
+    let rows = if t1 > t0 {
+        t0 / tw..(t1 - 1) / tw + 1
+    } else {
+        0..0
+    };
+    rows.map(move |row| {
+        let (lo, hi) = (t0.max(row * tw), t1.min((row + 1) * tw));
+        RowRun {
+            j: row / tiling.th,
+            ty: row % tiling.th,
+            tx0: lo - row * tw,
+            tx1: hi - row * tw,
+            at: lo - t0,
+        }
+    })
+}
+
+/// Row buffers of the transforms (reused across calls).
+struct Lines<T> {
+    zero_row: Vec<T>,
+    rows: Vec<T>,
+    even: Vec<T>,
+    odd: Vec<T>,
+}
+
+/// `V` of tiles `t0..t1` of a unit (`x` holds its images), as `[16][C_in][t1 − t0]`.
+///
+/// Tile `tx` of a tile row reads padded columns `2tx .. 2tx + 4` of four padded input rows.
+/// `Bᵀ·d` combines whole rows (contiguous vector work); the rows are then split into even and
+/// odd columns, so `·B` is unit-stride arithmetic whose results go straight to the 16 rows of
+/// `V`.
+fn transform_input<T: WithDType>(
+    g: &ConvGeom,
+    tiling: &Tiling,
+    x: &[T],
+    block: (usize, usize),
+    v: &mut Vec<T>,
+    l: &mut Lines<T>,
+) {
+    let (nb, zero) = (block.1 - block.0, T::from_f64(0.0));
+    v.resize(16 * g.c_in * nb, zero);
+    let (plane, wp, half) = (g.h * g.w, 2 * tiling.tw + 2, tiling.tw + 1);
+    l.rows.resize(4 * wp, zero);
+    l.zero_row.resize(g.w, zero);
+    l.even.resize(4 * half, zero);
+    l.odd.resize(4 * half, zero);
+    for run in row_runs(tiling, block) {
+        let n = run.tx1 - run.tx0;
+        for c in 0..g.c_in {
+            let src = &x[(run.j * g.c_in + c) * plane..][..plane];
+            // padded rows 2ty − 1 .. 2ty + 3 (a zero row outside the image); padded column k
+            // is input column k − 1
+            let row = |a: usize| match (2 * run.ty + a).checked_sub(1) {
+                Some(iy) if iy < g.h => &src[iy * g.w..(iy + 1) * g.w],
+                _ => &l.zero_row[..g.w],
+            };
+            let (s0, s1, s2, s3) = (row(0), row(1), row(2), row(3));
+            let (k0, k1) = (2 * run.tx0, 2 * run.tx1 + 2);
+            let (lo, hi) = (k0.max(1), k1.min(g.w + 1));
+            let (r0, rest) = l.rows.split_at_mut(wp);
+            let (r1, rest) = rest.split_at_mut(wp);
+            let (r2, r3) = rest.split_at_mut(wp);
+            for r in [&mut *r0, &mut *r1, &mut *r2, &mut *r3] {
+                r[k0..lo].fill(zero);
+                r[hi.max(lo)..k1].fill(zero);
+            }
+            // Bᵀ·d over whole rows
+            for k in lo..hi {
+                let (d0, d1, d2, d3) = (s0[k - 1], s1[k - 1], s2[k - 1], s3[k - 1]);
+                r0[k] = d0 - d2;
+                r1[k] = d1 + d2;
+                r2[k] = d2 - d1;
+                r3[k] = d1 - d3;
+            }
+            for a in 0..4 {
+                let row = &l.rows[a * wp..(a + 1) * wp];
+                let (e, o) = (
+                    &mut l.even[a * half..(a + 1) * half],
+                    &mut l.odd[a * half..(a + 1) * half],
+                );
+                for i in run.tx0..=run.tx1 {
+                    e[i] = row[2 * i];
+                    o[i] = row[2 * i + 1];
+                }
+                let (e, o) = (&*e, &*o);
+                let out = |xi: usize| {
+                    let start = (xi * g.c_in + c) * nb + run.at;
+                    start..start + n
+                };
+                let r = out(4 * a);
+                for (i, d) in v[r].iter_mut().enumerate() {
+                    let t = run.tx0 + i;
+                    *d = e[t] - e[t + 1];
+                }
+                let r = out(4 * a + 1);
+                for (i, d) in v[r].iter_mut().enumerate() {
+                    let t = run.tx0 + i;
+                    *d = o[t] + e[t + 1];
+                }
+                let r = out(4 * a + 2);
+                for (i, d) in v[r].iter_mut().enumerate() {
+                    let t = run.tx0 + i;
+                    *d = e[t + 1] - o[t];
+                }
+                let r = out(4 * a + 3);
+                for (i, d) in v[r].iter_mut().enumerate() {
+                    let t = run.tx0 + i;
+                    *d = o[t] - o[t + 1];
+                }
+            }
+        }
+    }
+}
+
+/// `dM` of tiles `t0..t1` from the output gradient `dy` of a unit, as `[16][C_out][t1 − t0]`:
+/// each 2×2 gradient tile expanded by `A·dy·Aᵀ`, with zeros past the image edge.
+fn transform_output_grad<T: WithDType>(
+    g: &ConvGeom,
+    tiling: &Tiling,
+    dy: &[T],
+    block: (usize, usize),
+    dm: &mut Vec<T>,
+    l: &mut Lines<T>,
+) {
+    let (nb, zero) = (block.1 - block.0, T::from_f64(0.0));
+    dm.resize(16 * g.c_out * nb, zero);
+    let (plane, tw) = (g.ho * g.wo, tiling.tw);
+    // even/odd columns of the two output rows, then their column expansions E[r][b]
+    l.even.resize(2 * tw, zero);
+    l.odd.resize(2 * tw, zero);
+    l.rows.resize(8 * tw, zero);
+    for run in row_runs(tiling, block) {
+        let n = run.tx1 - run.tx0;
+        for c in 0..g.c_out {
+            let src = &dy[(run.j * g.c_out + c) * plane..][..plane];
+            for r in 0..2 {
+                let (e, o) = (&mut l.even[r * tw..][..n], &mut l.odd[r * tw..][..n]);
+                let oy = 2 * run.ty + r;
+                if oy >= g.ho {
+                    e.fill(zero);
+                    o.fill(zero);
+                    continue;
+                }
+                let row = &src[oy * g.wo..(oy + 1) * g.wo];
+                for i in 0..n {
+                    let ox = 2 * (run.tx0 + i);
+                    e[i] = row[ox];
+                    o[i] = if ox + 1 < g.wo { row[ox + 1] } else { zero };
+                }
+            }
+            for r in 0..2 {
+                let (e, o) = (&l.even[r * tw..][..n], &l.odd[r * tw..][..n]);
+                let ex = &mut l.rows[4 * r * tw..][..4 * tw];
+                for i in 0..n {
+                    ex[i] = e[i];
+                    ex[tw + i] = e[i] + o[i];
+                    ex[2 * tw + i] = e[i] - o[i];
+                    ex[3 * tw + i] = zero - o[i];
+                }
+            }
+            for b in 0..4 {
+                let (c0, c1) = (&l.rows[b * tw..][..n], &l.rows[(4 + b) * tw..][..n]);
+                let row = |a: usize| {
+                    let start = ((4 * a + b) * g.c_out + c) * nb + run.at;
+                    start..start + n
+                };
+                let r = row(0);
+                dm[r].copy_from_slice(c0);
+                let r = row(1);
+                for (d, (&p, &q)) in dm[r].iter_mut().zip(c0.iter().zip(c1)) {
+                    *d = p + q;
+                }
+                let r = row(2);
+                for (d, (&p, &q)) in dm[r].iter_mut().zip(c0.iter().zip(c1)) {
+                    *d = p - q;
+                }
+                let r = row(3);
+                for (d, &q) in dm[r].iter_mut().zip(c1) {
+                    *d = zero - q;
+                }
+            }
+        }
+    }
+}
+
+/// Writes the outputs of tiles `t0..t1` from `M` into the unit's `y` (bias + ReLU if given):
+/// `Aᵀ·M` combines rows of `M` (contiguous over the tiles of a run), `·A` gives the even and
+/// odd output columns, which are interleaved into the two output rows.
+fn write_output<T: WithDType>(
+    g: &ConvGeom,
+    tiling: &Tiling,
+    m: &[T],
+    block: (usize, usize),
+    bias_relu: Option<&[T]>,
+    y: &mut [T],
+    l: &mut Lines<T>,
+) {
+    let (nb, zero) = (block.1 - block.0, T::from_f64(0.0));
+    let (plane, tw) = (g.ho * g.wo, tiling.tw);
+    l.rows.resize(8 * tw, zero);
+    l.even.resize(2 * tw, zero);
+    l.odd.resize(2 * tw, zero);
+    for run in row_runs(tiling, block) {
+        let n = run.tx1 - run.tx0;
+        for c in 0..g.c_out {
+            let mrow = |xi: usize| &m[(xi * g.c_out + c) * nb + run.at..][..n];
+            // S[a][b] = (Aᵀ·M)[a][b]
+            for b in 0..4 {
+                let (m0, m1, m2, m3) = (mrow(b), mrow(4 + b), mrow(8 + b), mrow(12 + b));
+                let (s0, s1) = l.rows.split_at_mut(4 * tw);
+                let (s0, s1) = (&mut s0[b * tw..][..n], &mut s1[b * tw..][..n]);
+                for i in 0..n {
+                    s0[i] = m0[i] + m1[i] + m2[i];
+                    s1[i] = m1[i] - m2[i] - m3[i];
+                }
+            }
+            for a in 0..2 {
+                let s = |b: usize| &l.rows[(4 * a + b) * tw..][..n];
+                let (s0, s1, s2, s3) = (s(0), s(1), s(2), s(3));
+                let (e, o) = (&mut l.even[a * tw..][..n], &mut l.odd[a * tw..][..n]);
+                for i in 0..n {
+                    e[i] = s0[i] + s1[i] + s2[i];
+                    o[i] = s1[i] - s2[i] - s3[i];
+                }
+            }
+            let dst = &mut y[(run.j * g.c_out + c) * plane..][..plane];
+            for a in 0..2 {
+                let oy = 2 * run.ty + a;
+                if oy >= g.ho {
+                    continue;
+                }
+                let (e, o) = (&l.even[a * tw..][..n], &l.odd[a * tw..][..n]);
+                let (lo, hi) = (2 * run.tx0, (2 * run.tx1).min(g.wo));
+                let out = &mut dst[oy * g.wo + lo..oy * g.wo + hi];
+                for (i, pair) in out.chunks_mut(2).enumerate() {
+                    pair[0] = e[i];
+                    if let Some(second) = pair.get_mut(1) {
+                        *second = o[i];
+                    }
+                }
+                if let Some(b) = bias_relu {
+                    let bc = b[c];
+                    for v in out.iter_mut() {
+                        let t = *v + bc;
+                        *v = if t > zero { t } else { zero };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Per-worker buffers: one block's `V` and `M` (or `dM`).
+struct Scratch<T> {
+    v: Vec<T>,
+    m: Vec<T>,
+    lines: Lines<T>,
+}
+
+impl<T> Default for Scratch<T> {
+    fn default() -> Self {
+        Scratch {
+            v: Vec::new(),
+            m: Vec::new(),
+            lines: Lines {
+                zero_row: Vec::new(),
+                rows: Vec::new(),
+                even: Vec::new(),
+                odd: Vec::new(),
+            },
+        }
+    }
+}
+
+/// Forward of one unit of images.
+#[allow(clippy::too_many_arguments)]
+fn forward_unit<T: WithDType>(
+    g: &ConvGeom,
+    tiling: &Tiling,
+    u: &[T],
+    x: &[T],
+    bias_relu: Option<&[T]>,
+    y: &mut [T],
+    s: &mut Scratch<T>,
+    par: gemm::Parallelism,
+) {
+    let imgs = y.len() / (g.c_out * g.ho * g.wo);
+    let zero = T::from_f64(0.0);
+    for (t0, t1) in tiling.blocks(imgs) {
+        let nb = t1 - t0;
+        transform_input(g, tiling, x, (t0, t1), &mut s.v, &mut s.lines);
+        s.m.resize(16 * g.c_out * nb, zero);
+        for xi in 0..16 {
+            // SAFETY: M_ξ is [c_out, nb], U_ξ [c_out, c_in], V_ξ [c_in, nb], all row-major
+            // slices of the buffers sized above.
+            unsafe {
+                gemm_into(
+                    (g.c_out, nb, g.c_in),
+                    s.m[xi * g.c_out * nb..].as_mut_ptr(),
+                    nb,
+                    false,
+                    u[xi * g.c_out * g.c_in..].as_ptr(),
+                    (g.c_in, 1),
+                    s.v[xi * g.c_in * nb..].as_ptr(),
+                    (nb, 1),
+                    par,
+                )
+            }
+        }
+        write_output(g, tiling, &s.m, (t0, t1), bias_relu, y, &mut s.lines);
+    }
+}
+
+/// `y = conv3x3(x, w)` (stride 1, pad 1), then `relu(y + b)` if `bias_relu` is given.
+pub(crate) fn forward<T: WithDType>(
+    g: &ConvGeom,
+    x: &[T],
+    w: &[T],
+    bias_relu: Option<&[T]>,
+) -> Vec<T> {
+    let out_image = g.c_out * g.ho * g.wo;
+    let mut y = vec![T::from_f64(0.0); g.batch * out_image];
+    let u = filter_transform(w, g.c_out, g.c_in);
+    let tiling = Tiling::new(g, g.c_in + g.c_out);
+    let (per, parallel, par) = plan(g);
+    let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * out_image);
+    if parallel {
+        y.par_chunks_mut(y_len)
+            .zip(x.par_chunks(x_len))
+            .for_each_init(Scratch::default, |s, (yu, xu)| {
+                forward_unit(g, &tiling, &u, xu, bias_relu, yu, s, par)
+            });
+    } else {
+        let mut s = Scratch::default();
+        for (yu, xu) in y.chunks_mut(y_len).zip(x.chunks(x_len)) {
+            forward_unit(g, &tiling, &u, xu, bias_relu, yu, &mut s, par);
+        }
+    }
+    y
+}
+
+/// Input gradient: the forward convolution of `dy` with `w` flipped in space and with its
+/// channel axes swapped.
+pub(crate) fn grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], w: &[T]) -> Vec<T> {
+    let mut flipped = vec![T::from_f64(0.0); w.len()];
+    for co in 0..g.c_out {
+        for ci in 0..g.c_in {
+            let src = &w[(co * g.c_in + ci) * 9..][..9];
+            let dst = &mut flipped[(ci * g.c_out + co) * 9..][..9];
+            for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
+                *d = *s;
+            }
+        }
+    }
+    let gt = ConvGeom {
+        c_in: g.c_out,
+        c_out: g.c_in,
+        ..*g
+    };
+    forward(&gt, dy, &flipped, None)
+}
+
+/// `dU += Σ over the unit's tiles of dM_ξ · V_ξᵀ`.
+fn grad_weight_unit<T: WithDType>(
+    g: &ConvGeom,
+    tiling: &Tiling,
+    x: &[T],
+    dy: &[T],
+    du: &mut [T],
+    s: &mut Scratch<T>,
+    par: gemm::Parallelism,
+) {
+    let imgs = dy.len() / (g.c_out * g.ho * g.wo);
+    for (t0, t1) in tiling.blocks(imgs) {
+        let nb = t1 - t0;
+        transform_input(g, tiling, x, (t0, t1), &mut s.v, &mut s.lines);
+        transform_output_grad(g, tiling, dy, (t0, t1), &mut s.m, &mut s.lines);
+        for xi in 0..16 {
+            // SAFETY: dU_ξ is [c_out, c_in]; dM_ξ [c_out, nb]; V_ξᵀ is read from the
+            // [c_in, nb] block with strides (1, nb).
+            unsafe {
+                gemm_into(
+                    (g.c_out, g.c_in, nb),
+                    du[xi * g.c_out * g.c_in..].as_mut_ptr(),
+                    g.c_in,
+                    true,
+                    s.m[xi * g.c_out * nb..].as_ptr(),
+                    (nb, 1),
+                    s.v[xi * g.c_in * nb..].as_ptr(),
+                    (1, nb),
+                    par,
+                )
+            }
+        }
+    }
+}
+
+/// `len` zeros, written rather than taken from fresh zero pages: the accumulating GEMM reads
+/// before it writes, which on never-touched pages costs a copy-on-write fault and a TLB
+/// shootdown per page.
+fn written_zeros<T: WithDType>(len: usize) -> Vec<T> {
+    let mut v = Vec::with_capacity(len);
+    v.resize(len, T::from_f64(0.0));
+    v
+}
+
+/// Weight gradient, summed over the batch in a fixed order (see `conv_grad_weight`).
+pub(crate) fn grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) -> Vec<T> {
+    let zero = T::from_f64(0.0);
+    let len = 16 * g.c_out * g.c_in;
+    let tiling = Tiling::new(g, g.c_in + g.c_out);
+    let (per, parallel, par) = plan(g);
+    let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * g.c_out * g.ho * g.wo);
+    let du = if parallel {
+        let units = g.batch.div_ceil(per);
+        let per_group = units.div_ceil(rayon::current_num_threads().max(1));
+        let partials: Vec<Vec<T>> = x
+            .par_chunks(x_len * per_group)
+            .zip(dy.par_chunks(y_len * per_group))
+            .map(|(xg, dyg)| {
+                let (mut du, mut s) = (written_zeros(len), Scratch::default());
+                for (xu, dyu) in xg.chunks(x_len).zip(dyg.chunks(y_len)) {
+                    grad_weight_unit(g, &tiling, xu, dyu, &mut du, &mut s, par);
+                }
+                du
+            })
+            .collect();
+        let mut parts = partials.into_iter();
+        let mut total = parts.next().unwrap_or_else(|| vec![zero; len]);
+        for part in parts {
+            total.iter_mut().zip(&part).for_each(|(a, &b)| *a += b);
+        }
+        total
+    } else {
+        let (mut du, mut s) = (written_zeros(len), Scratch::default());
+        for (xu, dyu) in x.chunks(x_len).zip(dy.chunks(y_len)) {
+            grad_weight_unit(g, &tiling, xu, dyu, &mut du, &mut s, par);
+        }
+        du
+    };
+    filter_transform_adjoint(&du, g.c_out, g.c_in)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv_kernels::{im2col_forward, im2col_grad_input, im2col_grad_weight};
+    use rand::{Rng, SeedableRng};
+
+    fn random(n: usize, seed: u64) -> Vec<f64> {
+        let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| r.random_range(-1.0..1.0)).collect()
+    }
+
+    fn rel_err(a: &[f64], b: &[f64]) -> f64 {
+        let scale = b.iter().fold(1e-300f64, |m, v| m.max(v.abs()));
+        a.iter()
+            .zip(b)
+            .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()))
+            / scale
+    }
+
+    /// Shapes with odd sizes, single rows/columns, batch 1, channels not a multiple of 8, and
+    /// (with 200+ tiles of 16+16 channels) several blocks per image.
+    const SHAPES: &[(usize, usize, usize, usize, usize)] = &[
+        (1, 16, 16, 1, 1),
+        (2, 17, 19, 7, 9),
+        (1, 16, 23, 5, 1),
+        (3, 21, 16, 2, 6),
+        (2, 16, 18, 33, 31),
+        (5, 24, 17, 3, 3),
+    ];
+
+    #[test]
+    fn all_three_passes_match_im2col_in_f64() {
+        for (seed, &(b, ci, co, h, w)) in SHAPES.iter().enumerate() {
+            let g = ConvGeom::new(&[b, ci, h, w], &[co, ci, 3, 3], 1, 1).unwrap();
+            assert!(applies(&g));
+            let s = 10 * seed as u64;
+            let (x, wt) = (random(b * ci * h * w, s), random(co * ci * 9, s + 1));
+            let (bias, dy) = (random(co, s + 2), random(b * co * h * w, s + 3));
+            let cases = [
+                (
+                    "forward",
+                    forward(&g, &x, &wt, None),
+                    im2col_forward(&g, &x, &wt, None),
+                ),
+                (
+                    "forward+bias+relu",
+                    forward(&g, &x, &wt, Some(&bias)),
+                    im2col_forward(&g, &x, &wt, Some(&bias)),
+                ),
+                (
+                    "grad input",
+                    grad_input(&g, &dy, &wt),
+                    im2col_grad_input(&g, &dy, &wt),
+                ),
+                (
+                    "grad weight",
+                    grad_weight(&g, &x, &dy),
+                    im2col_grad_weight(&g, &x, &dy),
+                ),
+            ];
+            for (what, ours, reference) in cases {
+                let err = rel_err(&ours, &reference);
+                assert!(
+                    err < 1e-12,
+                    "{what} {:?}: rel err {err:e}",
+                    (b, ci, co, h, w)
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn filter_transform_adjoint_is_the_transpose() {
+        // <G g Gᵀ, r> = <g, Gᵀ r G> for random g and r
+        let (co, ci) = (3, 2);
+        let (g, r) = (random(co * ci * 9, 1), random(16 * co * ci, 2));
+        let lhs: f64 = filter_transform(&g, co, ci)
+            .iter()
+            .zip(&r)
+            .map(|(a, b)| a * b)
+            .sum();
+        let rhs: f64 = filter_transform_adjoint(&r, co, ci)
+            .iter()
+            .zip(&g)
+            .map(|(a, b)| a * b)
+            .sum();
+        assert!(
+            (lhs - rhs).abs() < 1e-12 * lhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
+    }
+}
