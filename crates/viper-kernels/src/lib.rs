@@ -21,6 +21,7 @@ mod bias;
 mod conv;
 mod conv_kernels;
 mod pool;
+mod simd;
 mod storage;
 mod winograd;
 

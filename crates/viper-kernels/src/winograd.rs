@@ -17,6 +17,7 @@
 //! that its `V` and `M` stay in L2 while the 16 GEMMs run.
 
 use crate::conv_kernels::{gemm_into, plan, ConvGeom};
+use crate::simd::multiversion;
 use candle_core::WithDType;
 use rayon::prelude::*;
 
@@ -65,23 +66,38 @@ impl Tiling {
     }
 }
 
+/// Kernels per parallel work item of the filter transforms.
+const FILTER_CHUNK: usize = 4096;
+
 /// `G g Gᵀ` of every (c_out, c_in) kernel, as `[16][C_out][C_in]`.
 fn filter_transform<T: WithDType>(w: &[T], c_out: usize, c_in: usize) -> Vec<T> {
     let (zero, half) = (T::from_f64(0.0), T::from_f64(0.5));
     let n = c_out * c_in;
     let mut u = vec![zero; 16 * n];
-    // G rows: (1,0,0), ½(1,1,1), ½(1,−1,1), (0,0,1)
-    let g_rows = |a: T, b: T, c: T| [a, half * (a + b + c), half * (a - b + c), c];
-    for (p, k) in w.chunks_exact(9).enumerate() {
-        // columns of G·g (4×3), then G·(G·g)ᵀ
-        let cols: [[T; 4]; 3] = std::array::from_fn(|j| g_rows(k[j], k[3 + j], k[6 + j]));
-        for a in 0..4 {
-            let row = g_rows(cols[0][a], cols[1][a], cols[2][a]);
-            for (b, &val) in row.iter().enumerate() {
-                u[(4 * a + b) * n + p] = val;
-            }
+    // each work item owns the same kernel range of all 16 rows
+    let mut items: Vec<Vec<&mut [T]>> = (0..n.div_ceil(FILTER_CHUNK)).map(|_| Vec::new()).collect();
+    for row in u.chunks_mut(n.max(1)) {
+        for (item, piece) in items.iter_mut().zip(row.chunks_mut(FILTER_CHUNK)) {
+            item.push(piece);
         }
     }
+    // G rows: (1,0,0), ½(1,1,1), ½(1,−1,1), (0,0,1)
+    let g_rows = |a: T, b: T, c: T| [a, half * (a + b + c), half * (a - b + c), c];
+    items
+        .into_par_iter()
+        .zip(w.par_chunks(9 * FILTER_CHUNK))
+        .for_each(|(mut rows, kernels)| {
+            for (p, k) in kernels.chunks_exact(9).enumerate() {
+                // columns of G·g (4×3), then G·(G·g)ᵀ
+                let cols: [[T; 4]; 3] = std::array::from_fn(|j| g_rows(k[j], k[3 + j], k[6 + j]));
+                for a in 0..4 {
+                    let row = g_rows(cols[0][a], cols[1][a], cols[2][a]);
+                    for (b, &val) in row.iter().enumerate() {
+                        rows[4 * a + b][p] = val;
+                    }
+                }
+            }
+        });
     u
 }
 
@@ -95,17 +111,48 @@ fn filter_transform_adjoint<T: WithDType>(du: &[T], c_out: usize, c_in: usize) -
         [v[0] + s, d, s + v[3]]
     };
     let mut w = vec![zero; 9 * n];
-    for (p, k) in w.chunks_exact_mut(9).enumerate() {
-        let at = |a: usize, b: usize| du[(4 * a + b) * n + p];
-        // rows of Gᵀ·dU (3×4), then (Gᵀ·dU)·G
-        let cols: [[T; 3]; 4] =
-            std::array::from_fn(|b| gt([at(0, b), at(1, b), at(2, b), at(3, b)]));
-        for i in 0..3 {
-            let row = gt([cols[0][i], cols[1][i], cols[2][i], cols[3][i]]);
-            k[3 * i..3 * i + 3].copy_from_slice(&row);
+    w.par_chunks_mut(9 * FILTER_CHUNK)
+        .enumerate()
+        .for_each(|(chunk, kernels)| {
+            for (i, k) in kernels.chunks_exact_mut(9).enumerate() {
+                let p = chunk * FILTER_CHUNK + i;
+                let at = |a: usize, b: usize| du[(4 * a + b) * n + p];
+                // rows of Gᵀ·dU (3×4), then (Gᵀ·dU)·G
+                let cols: [[T; 3]; 4] =
+                    std::array::from_fn(|b| gt([at(0, b), at(1, b), at(2, b), at(3, b)]));
+                for i in 0..3 {
+                    let row = gt([cols[0][i], cols[1][i], cols[2][i], cols[3][i]]);
+                    k[3 * i..3 * i + 3].copy_from_slice(&row);
+                }
+            }
+        });
+    w
+}
+
+/// Which matrix of `U` a GEMM reads as its left operand.
+#[derive(Clone, Copy)]
+enum KernelView {
+    /// `U_ξ` itself: the forward convolution.
+    Direct,
+    /// `U_σ(ξ)ᵀ`, where σ swaps transform rows/columns 0 and 3: the transform of the kernel
+    /// flipped in space with its channel axes swapped, since `G·rev(g)` is `G·g` with entries
+    /// 0 and 3 swapped. Convolving `dy` with it gives the input gradient.
+    FlippedTransposed,
+}
+
+impl KernelView {
+    /// Offset of the operand in `U` and its (row, column) strides, for position `xi` of a
+    /// convolution with geometry `g` (the input-gradient geometry for `FlippedTransposed`).
+    fn operand(self, g: &ConvGeom, xi: usize) -> (usize, (usize, usize)) {
+        let n = g.c_out * g.c_in;
+        match self {
+            KernelView::Direct => (xi * n, (g.c_in, 1)),
+            KernelView::FlippedTransposed => {
+                let sigma = |i: usize| if i == 0 || i == 3 { 3 - i } else { i };
+                ((4 * sigma(xi / 4) + sigma(xi % 4)) * n, (1, g.c_out))
+            }
         }
     }
-    w
 }
 
 /// A run of tiles inside one tile row: image `j`, tile row `ty`, tile columns `tx0..tx1`,
@@ -151,8 +198,9 @@ struct Lines<T> {
 /// Tile `tx` of a tile row reads padded columns `2tx .. 2tx + 4` of four padded input rows.
 /// `Bᵀ·d` combines whole rows (contiguous vector work); the rows are then split into even and
 /// odd columns, so `·B` is unit-stride arithmetic whose results go straight to the 16 rows of
-/// `V`.
-fn transform_input<T: WithDType>(
+/// `V`. Loops run over slices cut to one length, so they compile without bounds checks.
+#[inline(always)]
+fn transform_input_body<T: WithDType>(
     g: &ConvGeom,
     tiling: &Tiling,
     x: &[T],
@@ -177,58 +225,56 @@ fn transform_input<T: WithDType>(
                 Some(iy) if iy < g.h => &src[iy * g.w..(iy + 1) * g.w],
                 _ => &l.zero_row[..g.w],
             };
-            let (s0, s1, s2, s3) = (row(0), row(1), row(2), row(3));
             let (k0, k1) = (2 * run.tx0, 2 * run.tx1 + 2);
-            let (lo, hi) = (k0.max(1), k1.min(g.w + 1));
+            let (lo, hi) = (k0.max(1), k1.min(g.w + 1).max(k0.max(1)));
+            let len = hi - lo;
+            let (s0, s1, s2, s3) = (
+                &row(0)[lo - 1..][..len],
+                &row(1)[lo - 1..][..len],
+                &row(2)[lo - 1..][..len],
+                &row(3)[lo - 1..][..len],
+            );
             let (r0, rest) = l.rows.split_at_mut(wp);
             let (r1, rest) = rest.split_at_mut(wp);
             let (r2, r3) = rest.split_at_mut(wp);
             for r in [&mut *r0, &mut *r1, &mut *r2, &mut *r3] {
                 r[k0..lo].fill(zero);
-                r[hi.max(lo)..k1].fill(zero);
+                r[hi..k1].fill(zero);
             }
             // Bᵀ·d over whole rows
-            for k in lo..hi {
-                let (d0, d1, d2, d3) = (s0[k - 1], s1[k - 1], s2[k - 1], s3[k - 1]);
+            let (r0, r1, r2, r3) = (
+                &mut r0[lo..][..len],
+                &mut r1[lo..][..len],
+                &mut r2[lo..][..len],
+                &mut r3[lo..][..len],
+            );
+            for k in 0..len {
+                let (d0, d1, d2, d3) = (s0[k], s1[k], s2[k], s3[k]);
                 r0[k] = d0 - d2;
                 r1[k] = d1 + d2;
                 r2[k] = d2 - d1;
                 r3[k] = d1 - d3;
             }
             for a in 0..4 {
-                let row = &l.rows[a * wp..(a + 1) * wp];
-                let (e, o) = (
-                    &mut l.even[a * half..(a + 1) * half],
-                    &mut l.odd[a * half..(a + 1) * half],
-                );
-                for i in run.tx0..=run.tx1 {
-                    e[i] = row[2 * i];
-                    o[i] = row[2 * i + 1];
+                let row = &l.rows[a * wp + k0..a * wp + k1];
+                let e = &mut l.even[a * half + run.tx0..][..n + 1];
+                let o = &mut l.odd[a * half + run.tx0..][..n + 1];
+                for ((e, o), p) in e.iter_mut().zip(o.iter_mut()).zip(row.chunks_exact(2)) {
+                    *e = p[0];
+                    *o = p[1];
                 }
-                let (e, o) = (&*e, &*o);
-                let out = |xi: usize| {
-                    let start = (xi * g.c_in + c) * nb + run.at;
-                    start..start + n
-                };
-                let r = out(4 * a);
-                for (i, d) in v[r].iter_mut().enumerate() {
-                    let t = run.tx0 + i;
-                    *d = e[t] - e[t + 1];
-                }
-                let r = out(4 * a + 1);
-                for (i, d) in v[r].iter_mut().enumerate() {
-                    let t = run.tx0 + i;
-                    *d = o[t] + e[t + 1];
-                }
-                let r = out(4 * a + 2);
-                for (i, d) in v[r].iter_mut().enumerate() {
-                    let t = run.tx0 + i;
-                    *d = e[t + 1] - o[t];
-                }
-                let r = out(4 * a + 3);
-                for (i, d) in v[r].iter_mut().enumerate() {
-                    let t = run.tx0 + i;
-                    *d = o[t] - o[t + 1];
+                let (e0, e1) = (&e[..n], &e[1..n + 1]);
+                let (o0, o1) = (&o[..n], &o[1..n + 1]);
+                let at = |xi: usize| (xi * g.c_in + c) * nb + run.at;
+                let (v0, rest) = v[at(4 * a)..].split_at_mut(at(4 * a + 1) - at(4 * a));
+                let (v1, rest) = rest.split_at_mut(at(4 * a + 2) - at(4 * a + 1));
+                let (v2, v3) = rest.split_at_mut(at(4 * a + 3) - at(4 * a + 2));
+                let (v0, v1, v2, v3) = (&mut v0[..n], &mut v1[..n], &mut v2[..n], &mut v3[..n]);
+                for i in 0..n {
+                    v0[i] = e0[i] - e1[i];
+                    v1[i] = o0[i] + e1[i];
+                    v2[i] = e1[i] - o0[i];
+                    v3[i] = o0[i] - o1[i];
                 }
             }
         }
@@ -237,7 +283,8 @@ fn transform_input<T: WithDType>(
 
 /// `dM` of tiles `t0..t1` from the output gradient `dy` of a unit, as `[16][C_out][t1 − t0]`:
 /// each 2×2 gradient tile expanded by `A·dy·Aᵀ`, with zeros past the image edge.
-fn transform_output_grad<T: WithDType>(
+#[inline(always)]
+fn transform_output_grad_body<T: WithDType>(
     g: &ConvGeom,
     tiling: &Tiling,
     dy: &[T],
@@ -254,6 +301,8 @@ fn transform_output_grad<T: WithDType>(
     l.rows.resize(8 * tw, zero);
     for run in row_runs(tiling, block) {
         let n = run.tx1 - run.tx0;
+        // tiles whose second column lies inside the image
+        let full = n.min((g.wo / 2).saturating_sub(run.tx0));
         for c in 0..g.c_out {
             let src = &dy[(run.j * g.c_out + c) * plane..][..plane];
             for r in 0..2 {
@@ -264,42 +313,46 @@ fn transform_output_grad<T: WithDType>(
                     o.fill(zero);
                     continue;
                 }
-                let row = &src[oy * g.wo..(oy + 1) * g.wo];
-                for i in 0..n {
-                    let ox = 2 * (run.tx0 + i);
-                    e[i] = row[ox];
-                    o[i] = if ox + 1 < g.wo { row[ox + 1] } else { zero };
+                let row = &src[oy * g.wo + 2 * run.tx0..(oy + 1) * g.wo];
+                for ((e, o), p) in e.iter_mut().zip(o.iter_mut()).zip(row.chunks_exact(2)) {
+                    *e = p[0];
+                    *o = p[1];
+                }
+                if full < n {
+                    // the last tile of an odd-width row has one column
+                    e[n - 1] = row[2 * (n - 1)];
+                    o[n - 1] = zero;
                 }
             }
             for r in 0..2 {
                 let (e, o) = (&l.even[r * tw..][..n], &l.odd[r * tw..][..n]);
                 let ex = &mut l.rows[4 * r * tw..][..4 * tw];
+                let (x0, rest) = ex.split_at_mut(tw);
+                let (x1, rest) = rest.split_at_mut(tw);
+                let (x2, x3) = rest.split_at_mut(tw);
+                let (x0, x1, x2, x3) = (&mut x0[..n], &mut x1[..n], &mut x2[..n], &mut x3[..n]);
                 for i in 0..n {
-                    ex[i] = e[i];
-                    ex[tw + i] = e[i] + o[i];
-                    ex[2 * tw + i] = e[i] - o[i];
-                    ex[3 * tw + i] = zero - o[i];
+                    x0[i] = e[i];
+                    x1[i] = e[i] + o[i];
+                    x2[i] = e[i] - o[i];
+                    x3[i] = zero - o[i];
                 }
             }
             for b in 0..4 {
                 let (c0, c1) = (&l.rows[b * tw..][..n], &l.rows[(4 + b) * tw..][..n]);
-                let row = |a: usize| {
-                    let start = ((4 * a + b) * g.c_out + c) * nb + run.at;
-                    start..start + n
-                };
-                let r = row(0);
-                dm[r].copy_from_slice(c0);
-                let r = row(1);
-                for (d, (&p, &q)) in dm[r].iter_mut().zip(c0.iter().zip(c1)) {
-                    *d = p + q;
+                let at = |a: usize| ((4 * a + b) * g.c_out + c) * nb + run.at;
+                dm[at(0)..][..n].copy_from_slice(c0);
+                let d1 = &mut dm[at(1)..][..n];
+                for i in 0..n {
+                    d1[i] = c0[i] + c1[i];
                 }
-                let r = row(2);
-                for (d, (&p, &q)) in dm[r].iter_mut().zip(c0.iter().zip(c1)) {
-                    *d = p - q;
+                let d2 = &mut dm[at(2)..][..n];
+                for i in 0..n {
+                    d2[i] = c0[i] - c1[i];
                 }
-                let r = row(3);
-                for (d, &q) in dm[r].iter_mut().zip(c1) {
-                    *d = zero - q;
+                let d3 = &mut dm[at(3)..][..n];
+                for i in 0..n {
+                    d3[i] = zero - c1[i];
                 }
             }
         }
@@ -309,7 +362,8 @@ fn transform_output_grad<T: WithDType>(
 /// Writes the outputs of tiles `t0..t1` from `M` into the unit's `y` (bias + ReLU if given):
 /// `Aᵀ·M` combines rows of `M` (contiguous over the tiles of a run), `·A` gives the even and
 /// odd output columns, which are interleaved into the two output rows.
-fn write_output<T: WithDType>(
+#[inline(always)]
+fn write_output_body<T: WithDType>(
     g: &ConvGeom,
     tiling: &Tiling,
     m: &[T],
@@ -355,11 +409,13 @@ fn write_output<T: WithDType>(
                 let (e, o) = (&l.even[a * tw..][..n], &l.odd[a * tw..][..n]);
                 let (lo, hi) = (2 * run.tx0, (2 * run.tx1).min(g.wo));
                 let out = &mut dst[oy * g.wo + lo..oy * g.wo + hi];
-                for (i, pair) in out.chunks_mut(2).enumerate() {
-                    pair[0] = e[i];
-                    if let Some(second) = pair.get_mut(1) {
-                        *second = o[i];
-                    }
+                let mut pairs = out.chunks_exact_mut(2);
+                for ((p, &e), &o) in (&mut pairs).zip(e).zip(o) {
+                    p[0] = e;
+                    p[1] = o;
+                }
+                if let [last] = pairs.into_remainder() {
+                    *last = e[n - 1];
                 }
                 if let Some(b) = bias_relu {
                     let bc = b[c];
@@ -371,6 +427,43 @@ fn write_output<T: WithDType>(
             }
         }
     }
+}
+
+multiversion! {
+    /// [`transform_input_body`] on the widest vector unit.
+    fn transform_input => transform_input_body(
+        g: &ConvGeom,
+        tiling: &Tiling,
+        x: &[T],
+        block: (usize, usize),
+        v: &mut Vec<T>,
+        l: &mut Lines<T>,
+    )
+}
+
+multiversion! {
+    /// [`transform_output_grad_body`] on the widest vector unit.
+    fn transform_output_grad => transform_output_grad_body(
+        g: &ConvGeom,
+        tiling: &Tiling,
+        dy: &[T],
+        block: (usize, usize),
+        dm: &mut Vec<T>,
+        l: &mut Lines<T>,
+    )
+}
+
+multiversion! {
+    /// [`write_output_body`] on the widest vector unit.
+    fn write_output => write_output_body(
+        g: &ConvGeom,
+        tiling: &Tiling,
+        m: &[T],
+        block: (usize, usize),
+        bias_relu: Option<&[T]>,
+        y: &mut [T],
+        l: &mut Lines<T>,
+    )
 }
 
 /// Per-worker buffers: one block's `V` and `M` (or `dM`).
@@ -400,7 +493,7 @@ impl<T> Default for Scratch<T> {
 fn forward_unit<T: WithDType>(
     g: &ConvGeom,
     tiling: &Tiling,
-    u: &[T],
+    (u, view): (&[T], KernelView),
     x: &[T],
     bias_relu: Option<&[T]>,
     y: &mut [T],
@@ -414,16 +507,17 @@ fn forward_unit<T: WithDType>(
         transform_input(g, tiling, x, (t0, t1), &mut s.v, &mut s.lines);
         s.m.resize(16 * g.c_out * nb, zero);
         for xi in 0..16 {
-            // SAFETY: M_ξ is [c_out, nb], U_ξ [c_out, c_in], V_ξ [c_in, nb], all row-major
-            // slices of the buffers sized above.
+            let (offset, strides) = view.operand(g, xi);
+            // SAFETY: M_ξ is [c_out, nb] and V_ξ [c_in, nb], row-major slices of the buffers
+            // sized above; the U operand is a [c_out, c_in] matrix of `u` with these strides.
             unsafe {
                 gemm_into(
                     (g.c_out, nb, g.c_in),
                     s.m[xi * g.c_out * nb..].as_mut_ptr(),
                     nb,
                     false,
-                    u[xi * g.c_out * g.c_in..].as_ptr(),
-                    (g.c_in, 1),
+                    u[offset..].as_ptr(),
+                    strides,
                     s.v[xi * g.c_in * nb..].as_ptr(),
                     (nb, 1),
                     par,
@@ -441,9 +535,31 @@ pub(crate) fn forward<T: WithDType>(
     w: &[T],
     bias_relu: Option<&[T]>,
 ) -> Vec<T> {
+    let u = filter_transform(w, g.c_out, g.c_in);
+    convolve(g, x, (&u, KernelView::Direct), bias_relu)
+}
+
+/// Input gradient: the convolution of `dy` with `w` flipped in space and with its channel axes
+/// swapped, read from the transform of `w` itself ([`KernelView::FlippedTransposed`]).
+pub(crate) fn grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], w: &[T]) -> Vec<T> {
+    let u = filter_transform(w, g.c_out, g.c_in);
+    let gt = ConvGeom {
+        c_in: g.c_out,
+        c_out: g.c_in,
+        ..*g
+    };
+    convolve(&gt, dy, (&u, KernelView::FlippedTransposed), None)
+}
+
+/// The batch loop shared by [`forward`] and [`grad_input`].
+fn convolve<T: WithDType>(
+    g: &ConvGeom,
+    x: &[T],
+    kernel: (&[T], KernelView),
+    bias_relu: Option<&[T]>,
+) -> Vec<T> {
     let out_image = g.c_out * g.ho * g.wo;
     let mut y = vec![T::from_f64(0.0); g.batch * out_image];
-    let u = filter_transform(w, g.c_out, g.c_in);
     let tiling = Tiling::new(g, g.c_in + g.c_out);
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * out_image);
@@ -451,36 +567,15 @@ pub(crate) fn forward<T: WithDType>(
         y.par_chunks_mut(y_len)
             .zip(x.par_chunks(x_len))
             .for_each_init(Scratch::default, |s, (yu, xu)| {
-                forward_unit(g, &tiling, &u, xu, bias_relu, yu, s, par)
+                forward_unit(g, &tiling, kernel, xu, bias_relu, yu, s, par)
             });
     } else {
         let mut s = Scratch::default();
         for (yu, xu) in y.chunks_mut(y_len).zip(x.chunks(x_len)) {
-            forward_unit(g, &tiling, &u, xu, bias_relu, yu, &mut s, par);
+            forward_unit(g, &tiling, kernel, xu, bias_relu, yu, &mut s, par);
         }
     }
     y
-}
-
-/// Input gradient: the forward convolution of `dy` with `w` flipped in space and with its
-/// channel axes swapped.
-pub(crate) fn grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], w: &[T]) -> Vec<T> {
-    let mut flipped = vec![T::from_f64(0.0); w.len()];
-    for co in 0..g.c_out {
-        for ci in 0..g.c_in {
-            let src = &w[(co * g.c_in + ci) * 9..][..9];
-            let dst = &mut flipped[(ci * g.c_out + co) * 9..][..9];
-            for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
-                *d = *s;
-            }
-        }
-    }
-    let gt = ConvGeom {
-        c_in: g.c_out,
-        c_out: g.c_in,
-        ..*g
-    };
-    forward(&gt, dy, &flipped, None)
 }
 
 /// `dU += Σ over the unit's tiles of dM_ξ · V_ξᵀ`.
@@ -551,7 +646,11 @@ pub(crate) fn grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) -> Vec<
         let mut parts = partials.into_iter();
         let mut total = parts.next().unwrap_or_else(|| vec![zero; len]);
         for part in parts {
-            total.iter_mut().zip(&part).for_each(|(a, &b)| *a += b);
+            // elementwise, so the sum order per element stays fixed
+            total
+                .par_chunks_mut(FILTER_CHUNK)
+                .zip(part.par_chunks(FILTER_CHUNK))
+                .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(a, &b)| *a += b));
         }
         total
     } else {
