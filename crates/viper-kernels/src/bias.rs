@@ -85,53 +85,12 @@ impl CustomOp2 for BiasActOp {
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let dy = dy.contiguous()?;
-        let dx = if self.relu {
-            y.apply_op2_no_bwd(&dy, &ReluMaskOp)?
-        } else {
-            dy
-        };
-        let db = dx.apply_op1_no_bwd(&ChannelSumOp)?.reshape(b.shape())?;
-        Ok((Some(dx), Some(db)))
-    }
-}
-
-/// `dx = dy · [y > 0]` from `(y, dy)`.
-pub(crate) struct ReluMaskOp;
-
-impl CustomOp2 for ReluMaskOp {
-    fn name(&self) -> &'static str {
-        "viper-relu-mask"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        if l1.dims() != l2.dims() {
-            candle_core::bail!(
-                "relu backward: output {:?} vs gradient {:?}",
-                l1.dims(),
-                l2.dims()
-            )
+        if self.relu {
+            let (dx, db) = relu_mask_and_bias_grad(y, &dy)?;
+            return Ok((Some(dx), Some(db.reshape(b.shape())?)));
         }
-        by_float_dtype!(s1, s2, self.name(), |T| {
-            let y = contiguous_slice::<T>(s1, l1, "relu output")?;
-            let dy = contiguous_slice::<T>(s2, l2, "relu output gradient")?;
-            let zero = T::from_f64(0.0);
-            let mut dx = vec![zero; y.len()];
-            const CHUNK: usize = 1 << 14;
-            dx.par_chunks_mut(CHUNK)
-                .zip(y.par_chunks(CHUNK).zip(dy.par_chunks(CHUNK)))
-                .for_each(|(d, (y, g))| {
-                    d.iter_mut().zip(y.iter().zip(g)).for_each(|(d, (&y, &g))| {
-                        *d = if y > zero { g } else { zero };
-                    })
-                });
-            (dx, l1.shape().clone())
-        })
+        let db = dy.apply_op1_no_bwd(&ChannelSumOp)?.reshape(b.shape())?;
+        Ok((Some(dy), Some(db)))
     }
 }
 
@@ -164,5 +123,79 @@ impl CustomOp1 for ChannelSumOp {
                 .collect();
             (sums, Shape::from(c))
         })
+    }
+}
+
+/// The backward of `relu(z)` with `z = … + b[c]`, in one pass over `y` and `dy`:
+/// `dz = dy · [y > 0]` and `db[c] = Σ_{n, spatial} dz[n, c, ...]` (per-plane sums in f64, added
+/// in plane order). `y` and `dy` are `[N, C, ...]`; `db` has `C` values.
+pub(crate) fn relu_mask_and_bias_grad(y: &Tensor, dy: &Tensor) -> Result<(Tensor, Tensor)> {
+    let (y, dy) = (y.contiguous()?, dy.contiguous()?);
+    if y.dims() != dy.dims() {
+        candle_core::bail!(
+            "relu backward: output {:?} vs gradient {:?}",
+            y.dims(),
+            dy.dims()
+        )
+    }
+    let (n, c, plane) = split_dims(y.dims(), "relu backward")?;
+    let (ys, yl) = y.storage_and_layout();
+    let (gs, gl) = dy.storage_and_layout();
+    let (candle_core::Storage::Cpu(ys), candle_core::Storage::Cpu(gs)) = (&*ys, &*gs) else {
+        candle_core::bail!("relu backward: the fused kernel runs on the CPU only")
+    };
+    fn run<T: WithDType>(
+        y: &[T],
+        dy: &[T],
+        (n, c, plane): (usize, usize, usize),
+    ) -> (Vec<T>, Vec<T>) {
+        let zero = T::from_f64(0.0);
+        let mut dz = vec![zero; y.len()];
+        let mut sums = vec![0.0f64; n * c];
+        if plane > 0 {
+            dz.par_chunks_mut(plane)
+                .zip(y.par_chunks(plane).zip(dy.par_chunks(plane)))
+                .zip(sums.par_iter_mut())
+                .for_each(|((d, (y, g)), sum)| {
+                    let mut acc = 0.0f64;
+                    for (d, (&y, &g)) in d.iter_mut().zip(y.iter().zip(g)) {
+                        let v = if y > zero { g } else { zero };
+                        *d = v;
+                        acc += v.to_f64();
+                    }
+                    *sum = acc;
+                });
+        }
+        let db = (0..c)
+            .map(|ch| T::from_f64((0..n).map(|i| sums[i * c + ch]).sum()))
+            .collect();
+        (dz, db)
+    }
+    let dev = y.device();
+    let dims = (n, c, plane);
+    let shape = y.shape().clone();
+    match crate::storage::float_dtype(ys, gs, "relu backward")? {
+        DType::F32 => {
+            let (dz, db) = run(
+                contiguous_slice::<f32>(ys, yl, "relu output")?,
+                contiguous_slice::<f32>(gs, gl, "relu output gradient")?,
+                dims,
+            );
+            Ok((
+                Tensor::from_vec(dz, shape, dev)?,
+                Tensor::from_vec(db, c, dev)?,
+            ))
+        }
+        _ => {
+            let (dz, db) = run(
+                contiguous_slice::<f64>(ys, yl, "relu output")?,
+                contiguous_slice::<f64>(gs, gl, "relu output gradient")?,
+                dims,
+            );
+            Ok((
+                Tensor::from_vec(dz, shape, dev)?,
+                Tensor::from_vec(db, c, dev)?,
+            ))
+        }
     }
 }

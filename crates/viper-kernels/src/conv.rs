@@ -2,7 +2,7 @@
 //! im2col + GEMM ([`crate::conv_kernels`]). The backward of the forward op calls the two
 //! gradient ops, so a training step never touches candle's `conv_transpose2d`.
 
-use crate::bias::{ChannelSumOp, ReluMaskOp};
+use crate::bias::relu_mask_and_bias_grad;
 use crate::conv_kernels::{conv_forward, conv_grad_input, conv_grad_weight, ConvGeom};
 use crate::storage::contiguous_slice;
 use candle_core::{
@@ -80,13 +80,17 @@ impl CustomOp2 for Conv2dOp {
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let dy = dy.contiguous()?;
-        let dx = dy.apply_op2_no_bwd(
-            w,
-            &ConvGradInputOp {
-                params: self.0,
-                x_dims: x.dims4()?,
-            },
-        )?;
+        let dx = if x.track_op() {
+            Some(dy.apply_op2_no_bwd(
+                w,
+                &ConvGradInputOp {
+                    params: self.0,
+                    x_dims: x.dims4()?,
+                },
+            )?)
+        } else {
+            None
+        };
         let dw = x.apply_op2_no_bwd(
             &dy,
             &ConvGradWeightOp {
@@ -94,7 +98,7 @@ impl CustomOp2 for Conv2dOp {
                 w_dims: w.dims4()?,
             },
         )?;
-        Ok((Some(dx), Some(dw)))
+        Ok((dx, Some(dw)))
     }
 }
 
@@ -224,15 +228,20 @@ impl CustomOp3 for Conv2dBiasReluOp {
         y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dz = y.apply_op2_no_bwd(&dy.contiguous()?, &ReluMaskOp)?;
-        let db = dz.apply_op1_no_bwd(&ChannelSumOp)?.reshape(b.shape())?;
-        let dx = dz.apply_op2_no_bwd(
-            w,
-            &ConvGradInputOp {
-                params: self.0,
-                x_dims: x.dims4()?,
-            },
-        )?;
+        let (dz, db) = relu_mask_and_bias_grad(y, dy)?;
+        let db = db.reshape(b.shape())?;
+        // the input gradient of a network's first layer (an image) is never used
+        let dx = if x.track_op() {
+            Some(dz.apply_op2_no_bwd(
+                w,
+                &ConvGradInputOp {
+                    params: self.0,
+                    x_dims: x.dims4()?,
+                },
+            )?)
+        } else {
+            None
+        };
         let dw = x.apply_op2_no_bwd(
             &dz,
             &ConvGradWeightOp {
@@ -240,6 +249,6 @@ impl CustomOp3 for Conv2dBiasReluOp {
                 w_dims: w.dims4()?,
             },
         )?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        Ok((dx, Some(dw), Some(db)))
     }
 }

@@ -59,21 +59,135 @@ impl Tiling {
         self.th * self.tw
     }
     fn blocks(&self, imgs: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+        // equal blocks: a short last block would make a GEMM with a tiny n
         let total = imgs * self.per_image();
+        let size = total.div_ceil(total.div_ceil(self.block).max(1)).max(1);
         (0..total)
-            .step_by(self.block)
-            .map(move |t0| (t0, (t0 + self.block).min(total)))
+            .step_by(size)
+            .map(move |t0| (t0, (t0 + size).min(total)))
     }
 }
 
 /// Kernels per parallel work item of the filter transforms.
 const FILTER_CHUNK: usize = 4096;
+/// Kernels transformed together, one per vector lane, in the filter transforms.
+const LANES: usize = 64;
+
+/// `G·[g0, g1, g2]` lane by lane: `(g0, ½(g0 + g1 + g2), ½(g0 − g1 + g2), g2)`.
+#[inline(always)]
+fn g_apply<T: WithDType>(g: [&[T; LANES]; 3], out: [&mut [T; LANES]; 4]) {
+    let half = T::from_f64(0.5);
+    let [o0, o1, o2, o3] = out;
+    for i in 0..LANES {
+        let (a, b, c) = (g[0][i], g[1][i], g[2][i]);
+        o0[i] = a;
+        o1[i] = half * (a + b + c);
+        o2[i] = half * (a - b + c);
+        o3[i] = c;
+    }
+}
+
+/// `Gᵀ·[v0, v1, v2, v3]` lane by lane: `(v0 + ½(v1 + v2), ½(v1 − v2), ½(v1 + v2) + v3)`.
+#[inline(always)]
+fn gt_apply<T: WithDType>(v: [&[T; LANES]; 4], out: [&mut [T; LANES]; 3]) {
+    let half = T::from_f64(0.5);
+    let [o0, o1, o2] = out;
+    for i in 0..LANES {
+        let (s, d) = (half * (v[1][i] + v[2][i]), half * (v[1][i] - v[2][i]));
+        o0[i] = v[0][i] + s;
+        o1[i] = d;
+        o2[i] = s + v[3][i];
+    }
+}
+
+/// [`filter_transform`] of one work item: `kernels` (9 values each) into the same range of
+/// the 16 rows of `U`, [`LANES`] kernels at a time in structure-of-arrays form so that every
+/// step is lane-wise arithmetic.
+#[inline(always)]
+fn filter_item_body<T: WithDType>(kernels: &[T], rows: &mut [&mut [T]]) {
+    let zero = T::from_f64(0.0);
+    let (mut g, mut c, mut u) = ([[zero; LANES]; 9], [[zero; LANES]; 12], [[zero; LANES]; 16]);
+    for (chunk_index, chunk) in kernels.chunks(9 * LANES).enumerate() {
+        let n = chunk.len() / 9;
+        for (i, k) in chunk.chunks_exact(9).enumerate() {
+            for j in 0..9 {
+                g[j][i] = k[j];
+            }
+        }
+        // c[4j + a] = (G·g)[a][j] (column j of g), then u[4a + b] = (G·(G·g)ᵀ)[b] of row a
+        for j in 0..3 {
+            let [c0, c1, c2, c3] = c[4 * j..4 * j + 4].each_mut_array();
+            g_apply([&g[j], &g[3 + j], &g[6 + j]], [c0, c1, c2, c3]);
+        }
+        for a in 0..4 {
+            let [u0, u1, u2, u3] = u[4 * a..4 * a + 4].each_mut_array();
+            g_apply([&c[a], &c[4 + a], &c[8 + a]], [u0, u1, u2, u3]);
+        }
+        let at = chunk_index * LANES;
+        for (row, ux) in rows.iter_mut().zip(&u) {
+            row[at..at + n].copy_from_slice(&ux[..n]);
+        }
+    }
+}
+
+/// [`filter_transform_adjoint`] of one work item: kernels `p0 ..` from the 16 rows of `dU`.
+#[inline(always)]
+fn filter_adjoint_item_body<T: WithDType>(du: &[T], n: usize, p0: usize, kernels: &mut [T]) {
+    let zero = T::from_f64(0.0);
+    let (mut d, mut r, mut w) = ([[zero; LANES]; 16], [[zero; LANES]; 12], [[zero; LANES]; 9]);
+    for (chunk_index, chunk) in kernels.chunks_mut(9 * LANES).enumerate() {
+        let (m, at) = (chunk.len() / 9, p0 + chunk_index * LANES);
+        for (xi, dx) in d.iter_mut().enumerate() {
+            dx[..m].copy_from_slice(&du[xi * n + at..][..m]);
+        }
+        // r[3b + i] = (Gᵀ·dU)[i][b] (column b of dU), then w[3i + j] = ((Gᵀ·dU)·G)[i][j]
+        for b in 0..4 {
+            let [r0, r1, r2] = r[3 * b..3 * b + 3].each_mut_array();
+            gt_apply([&d[b], &d[4 + b], &d[8 + b], &d[12 + b]], [r0, r1, r2]);
+        }
+        for i in 0..3 {
+            let [w0, w1, w2] = w[3 * i..3 * i + 3].each_mut_array();
+            gt_apply([&r[i], &r[3 + i], &r[6 + i], &r[9 + i]], [w0, w1, w2]);
+        }
+        for (i, k) in chunk.chunks_exact_mut(9).enumerate() {
+            for j in 0..9 {
+                k[j] = w[j][i];
+            }
+        }
+    }
+}
+
+/// Mutable references to each element of a slice of known length, as an array.
+trait EachMutArray<T> {
+    fn each_mut_array<const N: usize>(&mut self) -> [&mut T; N];
+}
+
+impl<T> EachMutArray<T> for [T] {
+    fn each_mut_array<const N: usize>(&mut self) -> [&mut T; N] {
+        let array: &mut [T; N] = self.try_into().expect("slice of the array's length");
+        array.each_mut()
+    }
+}
+
+multiversion! {
+    /// [`filter_item_body`] on the widest vector unit.
+    fn filter_item => filter_item_body(kernels: &[T], rows: &mut [&mut [T]])
+}
+
+multiversion! {
+    /// [`filter_adjoint_item_body`] on the widest vector unit.
+    fn filter_adjoint_item => filter_adjoint_item_body(
+        du: &[T],
+        n: usize,
+        p0: usize,
+        kernels: &mut [T],
+    )
+}
 
 /// `G g Gᵀ` of every (c_out, c_in) kernel, as `[16][C_out][C_in]`.
 fn filter_transform<T: WithDType>(w: &[T], c_out: usize, c_in: usize) -> Vec<T> {
-    let (zero, half) = (T::from_f64(0.0), T::from_f64(0.5));
     let n = c_out * c_in;
-    let mut u = vec![zero; 16 * n];
+    let mut u = vec![T::from_f64(0.0); 16 * n];
     // each work item owns the same kernel range of all 16 rows
     let mut items: Vec<Vec<&mut [T]>> = (0..n.div_ceil(FILTER_CHUNK)).map(|_| Vec::new()).collect();
     for row in u.chunks_mut(n.max(1)) {
@@ -81,51 +195,20 @@ fn filter_transform<T: WithDType>(w: &[T], c_out: usize, c_in: usize) -> Vec<T> 
             item.push(piece);
         }
     }
-    // G rows: (1,0,0), ½(1,1,1), ½(1,−1,1), (0,0,1)
-    let g_rows = |a: T, b: T, c: T| [a, half * (a + b + c), half * (a - b + c), c];
     items
         .into_par_iter()
         .zip(w.par_chunks(9 * FILTER_CHUNK))
-        .for_each(|(mut rows, kernels)| {
-            for (p, k) in kernels.chunks_exact(9).enumerate() {
-                // columns of G·g (4×3), then G·(G·g)ᵀ
-                let cols: [[T; 4]; 3] = std::array::from_fn(|j| g_rows(k[j], k[3 + j], k[6 + j]));
-                for a in 0..4 {
-                    let row = g_rows(cols[0][a], cols[1][a], cols[2][a]);
-                    for (b, &val) in row.iter().enumerate() {
-                        rows[4 * a + b][p] = val;
-                    }
-                }
-            }
-        });
+        .for_each(|(mut rows, kernels)| filter_item(kernels, &mut rows));
     u
 }
 
 /// `Gᵀ dU G`: the adjoint of [`filter_transform`], back to `[C_out, C_in, 3, 3]`.
 fn filter_transform_adjoint<T: WithDType>(du: &[T], c_out: usize, c_in: usize) -> Vec<T> {
-    let (zero, half) = (T::from_f64(0.0), T::from_f64(0.5));
     let n = c_out * c_in;
-    // Gᵀ applied to a 4-vector: (v0 + ½(v1 + v2), ½(v1 − v2), ½(v1 + v2) + v3)
-    let gt = |v: [T; 4]| {
-        let (s, d) = (half * (v[1] + v[2]), half * (v[1] - v[2]));
-        [v[0] + s, d, s + v[3]]
-    };
-    let mut w = vec![zero; 9 * n];
+    let mut w = vec![T::from_f64(0.0); 9 * n];
     w.par_chunks_mut(9 * FILTER_CHUNK)
         .enumerate()
-        .for_each(|(chunk, kernels)| {
-            for (i, k) in kernels.chunks_exact_mut(9).enumerate() {
-                let p = chunk * FILTER_CHUNK + i;
-                let at = |a: usize, b: usize| du[(4 * a + b) * n + p];
-                // rows of Gᵀ·dU (3×4), then (Gᵀ·dU)·G
-                let cols: [[T; 3]; 4] =
-                    std::array::from_fn(|b| gt([at(0, b), at(1, b), at(2, b), at(3, b)]));
-                for i in 0..3 {
-                    let row = gt([cols[0][i], cols[1][i], cols[2][i], cols[3][i]]);
-                    k[3 * i..3 * i + 3].copy_from_slice(&row);
-                }
-            }
-        });
+        .for_each(|(item, kernels)| filter_adjoint_item(du, n, item * FILTER_CHUNK, kernels));
     w
 }
 

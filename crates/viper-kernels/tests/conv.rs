@@ -277,3 +277,28 @@ fn bit_identical_check(case: Case) -> Result<()> {
     }
     Ok(())
 }
+
+#[test]
+fn a_constant_input_gets_no_gradient_and_the_weights_the_same_one() -> Result<()> {
+    // The first layer of a network sees an image, not a variable: its input gradient is
+    // skipped, which must not change the kernel and bias gradients.
+    for case in [(2, 17, 19, 7, 9, 3, 1, 1), (2, 3, 5, 7, 9, 3, 1, 1)] {
+        let (x, w, b) = inputs(800, &case, DType::F64)?;
+        let constant = x.as_tensor().detach();
+        let run = |input: &Tensor| -> Result<candle_core::backprop::GradStore> {
+            let y = viper_kernels::conv2d_bias_relu(input, &w, &b, params(&case))?;
+            y.sqr()?.sum_all()?.backward()
+        };
+        let (with_x, without_x) = (run(x.as_tensor())?, run(&constant)?);
+        assert!(with_x.get(&x).is_some());
+        assert!(without_x.get(&constant).is_none(), "{case:?}");
+        for v in [&w, &b] {
+            let err = rel_err(
+                with_x.get(v).expect("grad"),
+                without_x.get(v).expect("grad"),
+            )?;
+            assert!(err == 0.0, "{case:?}: rel err {err:e}");
+        }
+    }
+    Ok(())
+}
