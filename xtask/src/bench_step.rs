@@ -45,11 +45,15 @@ pub fn run(profile_name: &str, threads: usize, steps: usize, warmup: usize) -> R
                 negatives,
                 margin: 1.0,
             };
-            let s = time_steps(&profile, aggregator, batch, shape, steps, warmup)?;
+            let t = time_steps(&profile, aggregator, batch, shape, steps, warmup)?;
             println!(
-                "  {:<8} batch {batch:>2}: median step {s:.3} s, {:.1} images/s",
+                "  {:<8} batch {batch:>2}: median step {:.3} s, {:.1} images/s (forward+loss {:.3} s, backward {:.3} s, update {:.3} s)",
                 aggregator.name(),
-                batch as f64 / s
+                t.step,
+                batch as f64 / t.step,
+                t.forward,
+                t.backward,
+                t.update
             );
         }
     }
@@ -63,7 +67,7 @@ fn time_steps(
     shape: TripletShape,
     steps: usize,
     warmup: usize,
-) -> Result<f64> {
+) -> Result<StepTimes> {
     let dev = Device::Cpu;
     let model = Model::new(profile, aggregator, 0, DType::F32, &dev)?;
     let vars: Vec<_> = model.trainable_vars().into_iter().map(|(_, v)| v).collect();
@@ -88,17 +92,39 @@ fn time_steps(
         (batch, 3, profile.input_height, profile.input_width),
         &dev,
     )?;
-    let mut times = Vec::with_capacity(steps);
+    let mut phases: [Vec<f64>; 4] = Default::default();
     for step in 0..warmup + steps {
         let t0 = Instant::now();
         let descriptors = model.forward(&images, Mode::Train)?;
         let loss = triplet_loss(&descriptors, &shape, &mut miner)?;
+        loss.loss.to_scalar::<f32>()?;
+        let t1 = Instant::now();
         let grads = loss.loss.backward()?;
+        let t2 = Instant::now();
         optimizer.step(&grads)?;
-        let elapsed = t0.elapsed().as_secs_f64();
+        let t3 = Instant::now();
         if step >= warmup {
-            times.push(elapsed);
+            let spans = [t3 - t0, t1 - t0, t2 - t1, t3 - t2];
+            for (phase, span) in phases.iter_mut().zip(spans) {
+                phase.push(span.as_secs_f64());
+            }
         }
     }
-    Ok(median(&mut times))
+    let [mut total, mut forward, mut backward, mut update] = phases;
+    Ok(StepTimes {
+        step: median(&mut total),
+        forward: median(&mut forward),
+        backward: median(&mut backward),
+        update: median(&mut update),
+    })
+}
+
+/// Medians of a step and of its phases, in seconds.
+struct StepTimes {
+    step: f64,
+    /// Forward and loss.
+    forward: f64,
+    backward: f64,
+    /// Optimizer update.
+    update: f64,
 }

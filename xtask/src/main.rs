@@ -33,6 +33,7 @@ enum Task {
 }
 
 fn main() -> anyhow::Result<()> {
+    viper_kernels::run_candle_elementwise_ops_inline();
     match Cli::parse().task {
         Task::BenchTable(args) => bench_table::run_table(
             &args,

@@ -1,14 +1,15 @@
 //! Per-layer time of the three convolution passes (forward with bias+ReLU, input gradient,
 //! weight gradient) for the VGG-19 layers of `cargo xtask bench-train`'s reference case.
 //!
-//! `cargo run --release -p viper-kernels --example layer_times -- [batch] [height] [width] [threads]`
+//! `cargo run --release -p viper-kernels --example layer_times -- [batch] [height] [width]
+//! [threads] [block widths]`, e.g. `-- 28 64 80 2 8,16,32,64,64` for the `cpu` model profile
+//! (default: VGG-19's 64,128,256,512,512).
 
 use std::time::Instant;
 use viper_kernels::raw::{conv_forward, conv_grad_input, conv_grad_weight, ConvGeom};
 
-const VGG19_TO_CONV5_4: &[usize] = &[
-    64, 64, 0, 128, 128, 0, 256, 256, 256, 256, 0, 512, 512, 512, 512, 0, 512, 512, 512, 512,
-];
+/// Convolutions per VGG-19 block; a 2×2 max-pool follows each block but the last.
+const VGG19_BLOCKS: [usize; 5] = [2, 2, 4, 4, 4];
 
 fn best_of<F: FnMut()>(reps: usize, mut f: F) -> f64 {
     (0..reps)
@@ -21,11 +22,32 @@ fn best_of<F: FnMut()>(reps: usize, mut f: F) -> f64 {
 }
 
 fn main() {
-    let args: Vec<usize> = std::env::args()
-        .skip(1)
+    let raw: Vec<String> = std::env::args().skip(1).collect();
+    let widths: Vec<usize> = raw
+        .get(4)
+        .map(|w| {
+            w.split(',')
+                .map(|c| c.parse().expect("block widths: 64,128,..."))
+                .collect()
+        })
+        .unwrap_or_else(|| vec![64, 128, 256, 512, 512]);
+    assert_eq!(widths.len(), 5, "five block widths");
+    let args: Vec<usize> = raw
+        .iter()
+        .take(4)
         .map(|a| {
             a.parse()
                 .expect("numeric arguments: batch height width threads")
+        })
+        .collect();
+    // 0 marks a max-pool
+    let layers: Vec<usize> = VGG19_BLOCKS
+        .iter()
+        .zip(&widths)
+        .enumerate()
+        .flat_map(|(i, (&n, &c))| {
+            let pool = (i + 1 < VGG19_BLOCKS.len()).then_some(0);
+            std::iter::repeat_n(c, n).chain(pool)
         })
         .collect();
     let arg = |i: usize, d: usize| args.get(i).copied().unwrap_or(d);
@@ -41,7 +63,7 @@ fn main() {
     );
     let mut c_in = 3;
     let mut totals = [0.0f64; 3];
-    for &c_out in VGG19_TO_CONV5_4 {
+    for &c_out in &layers {
         if c_out == 0 {
             (h, w) = (h / 2, w / 2);
             continue;

@@ -29,6 +29,21 @@ pub use conv::ConvParams;
 
 use candle_core::{DType, Device, Result, Tensor};
 
+/// Makes candle run its own elementwise CPU ops on the calling thread (`CANDLE_NUM_THREADS=1`)
+/// unless the user has set that variable. Call it first thing in `main`, before any thread
+/// starts and before the first tensor op.
+///
+/// Why: candle 0.11 runs large elementwise ops on a pool of its own whose spare threads spin
+/// for up to 25 000 iterations after every op; those threads then compete for the cores with
+/// the rayon workers that run these kernels. On 2 cores, a `cpu`-profile training step is
+/// about 10 % faster without them (`cargo xtask bench-train --profile cpu`). candle's matmul
+/// keeps its threads: it uses rayon's count, not this variable.
+pub fn run_candle_elementwise_ops_inline() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 /// Whether the custom CPU kernels handle this tensor (CPU device, f32 or f64).
 pub fn uses_custom_kernels(t: &Tensor) -> bool {
     matches!(t.device(), Device::Cpu) && matches!(t.dtype(), DType::F32 | DType::F64)

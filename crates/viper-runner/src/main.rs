@@ -36,6 +36,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    viper_kernels::run_candle_elementwise_ops_inline();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Metrics(args) => cli::metrics::run(args),

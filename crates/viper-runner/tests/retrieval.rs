@@ -56,6 +56,7 @@ fn fixture() -> &'static Fixture {
         let run = dir.path().join("run");
         let options = TrainOptions {
             quiet: true,
+            device: Default::default(),
             cache_dir: Some(dir.path().join("cache")),
             stop_after_steps: None,
         };

@@ -237,3 +237,22 @@ fn a_diverging_run_stops_with_a_clear_error_and_keeps_a_finite_checkpoint() {
         "first: {err}\nresumed: {err_again}"
     );
 }
+
+#[test]
+#[cfg(not(feature = "cuda"))]
+fn a_cuda_device_in_a_cpu_build_is_a_clear_error_and_leaves_no_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, spec) = fixture(tmp.path());
+    let run = tmp.path().join("run");
+    let out = train(tmp.path(), &root, &spec, &run)
+        .args(["--device", "cuda"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.starts_with("viper: error:") && err.contains("--features cuda"),
+        "{err}"
+    );
+    assert!(!run.exists(), "a failed start left {}", run.display());
+}

@@ -59,6 +59,9 @@ pub struct TrainArgs {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+    /// Where to train: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: trainer::ComputeDevice,
     /// Stop after this many optimizer steps, as if killed (for testing --resume).
     #[arg(long, hide = true)]
     pub stop_after_steps: Option<u64>,
@@ -68,6 +71,7 @@ pub struct TrainArgs {
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let options = TrainOptions {
         quiet: args.quiet,
+        device: args.device,
         cache_dir: args.cache_dir.clone(),
         stop_after_steps: args.stop_after_steps,
     };

@@ -56,15 +56,58 @@ pub const MIN_MEMORY_FRAMES: usize = 32;
 /// Tries to draw valid tuples before the step is skipped.
 pub const MAX_TUPLE_TRIES: usize = 10;
 
-/// Options that do not change the numbers.
+/// Options that do not change what is computed (a GPU only rounds differently).
 #[derive(Debug, Clone, Default)]
 pub struct TrainOptions {
     /// Hide progress bars.
     pub quiet: bool,
+    /// Where the model runs.
+    pub device: ComputeDevice,
     /// Relevance cache directory (default `RUN_DIR/cache`).
     pub cache_dir: Option<std::path::PathBuf>,
     /// Stop (as if killed) after this many optimizer steps: for tests of `--resume`.
     pub stop_after_steps: Option<u64>,
+}
+
+/// The device a run trains on.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum ComputeDevice {
+    /// The CPU, with the `viper-kernels` convolutions.
+    #[default]
+    Cpu,
+    /// CUDA device `n`, with candle's own ops (needs a build with `--features cuda`).
+    Cuda(usize),
+}
+
+impl std::str::FromStr for ComputeDevice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "cpu" => Ok(ComputeDevice::Cpu),
+            "cuda" => Ok(ComputeDevice::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(ComputeDevice::Cuda)
+                .ok_or_else(|| format!("unknown device {s:?}: expected cpu, cuda or cuda:N")),
+        }
+    }
+}
+
+impl ComputeDevice {
+    /// Opens the device; a CUDA device in a build without the `cuda` feature is an error
+    /// that says how to get one.
+    pub fn open(self) -> anyhow::Result<Device> {
+        match self {
+            ComputeDevice::Cpu => Ok(Device::Cpu),
+            ComputeDevice::Cuda(n) => Device::new_cuda(n).map_err(|e| {
+                anyhow::anyhow!(
+                    "cannot open CUDA device {n}: {e} (GPU training needs a build with \
+                     `cargo build --release --features cuda` on a machine with the CUDA toolkit)"
+                )
+            }),
+        }
+    }
 }
 
 /// Why a run stopped early on purpose.
@@ -198,7 +241,7 @@ impl Trainer {
             .aggregator
             .parse()
             .map_err(|e: String| anyhow::anyhow!(e))?;
-        let device = Device::Cpu;
+        let device = options.device.open()?;
         let model = Model::new(&profile, aggregator, spec.seed, DType::F32, &device)?;
         if let Some(init) = &spec.init {
             load_init(&model, init)?;
@@ -622,6 +665,8 @@ pub fn train(spec: RunSpec, dir: &Path, options: TrainOptions) -> anyhow::Result
             dir.display()
         );
     }
+    // before anything is written, so that a missing GPU leaves no half-made run behind
+    options.device.open()?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     crate::atomic::write_json(&run_dir.spec(), &spec)?;
     let mut trainer = Trainer::new(spec, run_dir, options)?;
