@@ -144,32 +144,9 @@ pub(crate) fn relu_mask_and_bias_grad(y: &Tensor, dy: &Tensor) -> Result<(Tensor
     let (candle_core::Storage::Cpu(ys), candle_core::Storage::Cpu(gs)) = (&*ys, &*gs) else {
         candle_core::bail!("relu backward: the fused kernel runs on the CPU only")
     };
-    fn run<T: WithDType>(
-        y: &[T],
-        dy: &[T],
-        (n, c, plane): (usize, usize, usize),
-    ) -> (Vec<T>, Vec<T>) {
-        let zero = T::from_f64(0.0);
-        let mut dz = vec![zero; y.len()];
-        let mut sums = vec![0.0f64; n * c];
-        if plane > 0 {
-            dz.par_chunks_mut(plane)
-                .zip(y.par_chunks(plane).zip(dy.par_chunks(plane)))
-                .zip(sums.par_iter_mut())
-                .for_each(|((d, (y, g)), sum)| {
-                    let mut acc = 0.0f64;
-                    for (d, (&y, &g)) in d.iter_mut().zip(y.iter().zip(g)) {
-                        let v = if y > zero { g } else { zero };
-                        *d = v;
-                        acc += v.to_f64();
-                    }
-                    *sum = acc;
-                });
-        }
-        let db = (0..c)
-            .map(|ch| T::from_f64((0..n).map(|i| sums[i * c + ch]).sum()))
-            .collect();
-        (dz, db)
+    fn run<T: WithDType>(y: &[T], dy: &[T], dims: (usize, usize, usize)) -> (Vec<T>, Vec<T>) {
+        let (dz, sums) = relu_mask_and_channel_sums(y, dy, dims);
+        (dz, sums.into_iter().map(T::from_f64).collect())
     }
     let dev = y.device();
     let dims = (n, c, plane);
@@ -198,4 +175,34 @@ pub(crate) fn relu_mask_and_bias_grad(y: &Tensor, dy: &Tensor) -> Result<(Tensor
             ))
         }
     }
+}
+
+/// `dz = dy · [y > 0]` and `Σ_{n, spatial} dz[n, c, ...]` per channel (per-plane sums in f64,
+/// added in plane order), in one pass; `dims` is `(N, C, spatial size)`.
+pub(crate) fn relu_mask_and_channel_sums<T: WithDType>(
+    y: &[T],
+    dy: &[T],
+    (n, c, plane): (usize, usize, usize),
+) -> (Vec<T>, Vec<f64>) {
+    let zero = T::from_f64(0.0);
+    let mut dz = vec![zero; y.len()];
+    let mut sums = vec![0.0f64; n * c];
+    if plane > 0 {
+        dz.par_chunks_mut(plane)
+            .zip(y.par_chunks(plane).zip(dy.par_chunks(plane)))
+            .zip(sums.par_iter_mut())
+            .for_each(|((d, (y, g)), sum)| {
+                let mut acc = 0.0f64;
+                for (d, (&y, &g)) in d.iter_mut().zip(y.iter().zip(g)) {
+                    let v = if y > zero { g } else { zero };
+                    *d = v;
+                    acc += v.to_f64();
+                }
+                *sum = acc;
+            });
+    }
+    let per_channel = (0..c)
+        .map(|ch| (0..n).map(|i| sums[i * c + ch]).sum())
+        .collect();
+    (dz, per_channel)
 }

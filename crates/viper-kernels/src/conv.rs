@@ -2,8 +2,9 @@
 //! im2col + GEMM ([`crate::conv_kernels`]). The backward of the forward op calls the two
 //! gradient ops, so a training step never touches candle's `conv_transpose2d`.
 
-use crate::bias::relu_mask_and_bias_grad;
-use crate::conv_kernels::{conv_forward, conv_grad_input, conv_grad_weight, ConvGeom};
+use crate::conv_kernels::{
+    conv_bias_relu_backward, conv_forward, conv_grad_input, conv_grad_weight, ConvGeom,
+};
 use crate::storage::contiguous_slice;
 use candle_core::{
     CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
@@ -228,27 +229,47 @@ impl CustomOp3 for Conv2dBiasReluOp {
         y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dz, db) = relu_mask_and_bias_grad(y, dy)?;
-        let db = db.reshape(b.shape())?;
+        let g = ConvGeom::new(x.dims(), w.dims(), self.0.stride, self.0.padding)?;
         // the input gradient of a network's first layer (an image) is never used
-        let dx = if x.track_op() {
-            Some(dz.apply_op2_no_bwd(
-                w,
-                &ConvGradInputOp {
-                    params: self.0,
-                    x_dims: x.dims4()?,
-                },
-            )?)
-        } else {
-            None
+        let want_dx = x.track_op();
+        let dy = dy.contiguous()?;
+        let shapes = (x.shape(), w.shape(), b.shape());
+        let (dx, dw, db) = match x.dtype() {
+            DType::F32 => fused_backward::<f32>(&g, (x, w, y, &dy), want_dx, shapes)?,
+            DType::F64 => fused_backward::<f64>(&g, (x, w, y, &dy), want_dx, shapes)?,
+            other => candle_core::bail!("viper-conv2d-bias-relu backward: unsupported {other:?}"),
         };
-        let dw = x.apply_op2_no_bwd(
-            &dz,
-            &ConvGradWeightOp {
-                params: self.0,
-                w_dims: w.dims4()?,
-            },
-        )?;
         Ok((dx, Some(dw), Some(db)))
     }
+}
+
+/// The backward of [`Conv2dBiasReluOp`] on the slices of its CPU tensors.
+fn fused_backward<T: WithDType>(
+    g: &ConvGeom,
+    (x, w, y, dy): (&Tensor, &Tensor, &Tensor, &Tensor),
+    want_dx: bool,
+    (x_shape, w_shape, b_shape): (&Shape, &Shape, &Shape),
+) -> Result<(Option<Tensor>, Tensor, Tensor)> {
+    let guards = [x, w, y, dy].map(|t| t.storage_and_layout());
+    let mut slices = Vec::with_capacity(4);
+    for ((storage, layout), what) in
+        guards
+            .iter()
+            .zip(["input", "kernel", "output", "output gradient"])
+    {
+        let candle_core::Storage::Cpu(cpu) = &**storage else {
+            candle_core::bail!("viper-conv2d-bias-relu backward: {what} is not on the CPU")
+        };
+        slices.push(contiguous_slice::<T>(cpu, layout, what)?);
+    }
+    let [xs, ws, ys, dys] = slices[..] else {
+        unreachable!("four tensors")
+    };
+    let (dx, dw, db) = conv_bias_relu_backward(g, (xs, ws), (ys, dys), want_dx);
+    let dev = x.device();
+    Ok((
+        dx.map(|v| Tensor::from_vec(v, x_shape, dev)).transpose()?,
+        Tensor::from_vec(dw, w_shape, dev)?,
+        Tensor::from_vec(db, b_shape, dev)?,
+    ))
 }

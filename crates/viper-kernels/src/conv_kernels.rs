@@ -554,7 +554,7 @@ pub fn conv_forward<T: WithDType>(
 /// Gradient of the loss with respect to the input.
 pub fn conv_grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], wt: &[T]) -> Vec<T> {
     if winograd::applies(g) {
-        return winograd::grad_input(g, dy, wt);
+        return winograd::grad_input(g, (dy, None), wt);
     }
     im2col_grad_input(g, dy, wt)
 }
@@ -562,9 +562,29 @@ pub fn conv_grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], wt: &[T]) -> Vec<T>
 /// Gradient of the loss with respect to the kernel, summed over the batch.
 pub fn conv_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) -> Vec<T> {
     if winograd::applies(g) {
-        return winograd::grad_weight(g, x, dy);
+        return winograd::grad_weight(g, x, (dy, None)).0;
     }
     im2col_grad_weight(g, x, dy)
+}
+
+/// Backward of `y = relu(conv(x, w) + b)` from its output `y` and `dy`: the input gradient
+/// (when `want_dx`), the kernel gradient and the bias gradient. On Winograd the ReLU mask is
+/// applied while `dy` is read, so no masked copy of `dy` is made; the im2col path masks first.
+pub fn conv_bias_relu_backward<T: WithDType>(
+    g: &ConvGeom,
+    (x, wt): (&[T], &[T]),
+    (y, dy): (&[T], &[T]),
+    want_dx: bool,
+) -> (Option<Vec<T>>, Vec<T>, Vec<T>) {
+    let to_t = |sums: Vec<f64>| sums.into_iter().map(T::from_f64).collect::<Vec<T>>();
+    if winograd::applies(g) {
+        let dx = want_dx.then(|| winograd::grad_input(g, (dy, Some(y)), wt));
+        let (dw, db) = winograd::grad_weight(g, x, (dy, Some(y)));
+        return (dx, dw, to_t(db));
+    }
+    let (dz, db) = crate::bias::relu_mask_and_channel_sums(y, dy, (g.batch, g.c_out, g.ho * g.wo));
+    let dx = want_dx.then(|| im2col_grad_input(g, &dz, wt));
+    (dx, im2col_grad_weight(g, x, &dz), to_t(db))
 }
 
 /// [`conv_forward`] on im2col + GEMM, for every shape.

@@ -271,6 +271,9 @@ fn row_runs(tiling: &Tiling, (t0, t1): (usize, usize)) -> impl Iterator<Item = R
 /// Row buffers of the transforms (reused across calls).
 struct Lines<T> {
     zero_row: Vec<T>,
+    masked: Vec<T>,
+    mask_even: Vec<T>,
+    mask_odd: Vec<T>,
     rows: Vec<T>,
     even: Vec<T>,
     odd: Vec<T>,
@@ -286,7 +289,7 @@ struct Lines<T> {
 fn transform_input_body<T: WithDType>(
     g: &ConvGeom,
     tiling: &Tiling,
-    x: &[T],
+    (x, mask): (&[T], Option<&[T]>),
     block: (usize, usize),
     v: &mut Vec<T>,
     l: &mut Lines<T>,
@@ -296,21 +299,40 @@ fn transform_input_body<T: WithDType>(
     let (plane, wp, half) = (g.h * g.w, 2 * tiling.tw + 2, tiling.tw + 1);
     l.rows.resize(4 * wp, zero);
     l.zero_row.resize(g.w, zero);
+    l.masked.resize(4 * g.w, zero);
     l.even.resize(4 * half, zero);
     l.odd.resize(4 * half, zero);
     for run in row_runs(tiling, block) {
         let n = run.tx1 - run.tx0;
         for c in 0..g.c_in {
             let src = &x[(run.j * g.c_in + c) * plane..][..plane];
-            // padded rows 2ty − 1 .. 2ty + 3 (a zero row outside the image); padded column k
-            // is input column k − 1
-            let row = |a: usize| match (2 * run.ty + a).checked_sub(1) {
-                Some(iy) if iy < g.h => &src[iy * g.w..(iy + 1) * g.w],
-                _ => &l.zero_row[..g.w],
-            };
             let (k0, k1) = (2 * run.tx0, 2 * run.tx1 + 2);
             let (lo, hi) = (k0.max(1), k1.min(g.w + 1).max(k0.max(1)));
             let len = hi - lo;
+            let input_row = |a: usize| (2 * run.ty + a).checked_sub(1).filter(|&iy| iy < g.h);
+            if let Some(y) = mask {
+                // x · [y > 0] for the columns this run reads
+                let y = &y[(run.j * g.c_in + c) * plane..][..plane];
+                for a in 0..4 {
+                    if let Some(iy) = input_row(a) {
+                        let dst = &mut l.masked[a * g.w + lo - 1..][..len];
+                        let (xs, ys) = (
+                            &src[iy * g.w + lo - 1..][..len],
+                            &y[iy * g.w + lo - 1..][..len],
+                        );
+                        for k in 0..len {
+                            dst[k] = if ys[k] > zero { xs[k] } else { zero };
+                        }
+                    }
+                }
+            }
+            // padded rows 2ty − 1 .. 2ty + 3 (a zero row outside the image); padded column k
+            // is input column k − 1
+            let row = |a: usize| match input_row(a) {
+                Some(_) if mask.is_some() => &l.masked[a * g.w..(a + 1) * g.w],
+                Some(iy) => &src[iy * g.w..(iy + 1) * g.w],
+                None => &l.zero_row[..g.w],
+            };
             let (s0, s1, s2, s3) = (
                 &row(0)[lo - 1..][..len],
                 &row(1)[lo - 1..][..len],
@@ -370,10 +392,11 @@ fn transform_input_body<T: WithDType>(
 fn transform_output_grad_body<T: WithDType>(
     g: &ConvGeom,
     tiling: &Tiling,
-    dy: &[T],
+    (dy, mask): (&[T], Option<&[T]>),
     block: (usize, usize),
     dm: &mut Vec<T>,
     l: &mut Lines<T>,
+    bias_grad: &mut [f64],
 ) {
     let (nb, zero) = (block.1 - block.0, T::from_f64(0.0));
     dm.resize(16 * g.c_out * nb, zero);
@@ -381,6 +404,8 @@ fn transform_output_grad_body<T: WithDType>(
     // even/odd columns of the two output rows, then their column expansions E[r][b]
     l.even.resize(2 * tw, zero);
     l.odd.resize(2 * tw, zero);
+    l.mask_even.resize(tw, zero);
+    l.mask_odd.resize(tw, zero);
     l.rows.resize(8 * tw, zero);
     for run in row_runs(tiling, block) {
         let n = run.tx1 - run.tx0;
@@ -388,6 +413,8 @@ fn transform_output_grad_body<T: WithDType>(
         let full = n.min((g.wo / 2).saturating_sub(run.tx0));
         for c in 0..g.c_out {
             let src = &dy[(run.j * g.c_out + c) * plane..][..plane];
+            let ysrc = mask.map(|y| &y[(run.j * g.c_out + c) * plane..][..plane]);
+            let mut sum = 0.0f64;
             for r in 0..2 {
                 let (e, o) = (&mut l.even[r * tw..][..n], &mut l.odd[r * tw..][..n]);
                 let oy = 2 * run.ty + r;
@@ -396,7 +423,8 @@ fn transform_output_grad_body<T: WithDType>(
                     o.fill(zero);
                     continue;
                 }
-                let row = &src[oy * g.wo + 2 * run.tx0..(oy + 1) * g.wo];
+                let span = oy * g.wo + 2 * run.tx0..(oy + 1) * g.wo;
+                let row = &src[span.clone()];
                 for ((e, o), p) in e.iter_mut().zip(o.iter_mut()).zip(row.chunks_exact(2)) {
                     *e = p[0];
                     *o = p[1];
@@ -406,7 +434,28 @@ fn transform_output_grad_body<T: WithDType>(
                     e[n - 1] = row[2 * (n - 1)];
                     o[n - 1] = zero;
                 }
+                if let Some(y) = ysrc {
+                    // dy · [y > 0]: the ReLU backward, applied as the values are read
+                    let y = &y[span];
+                    let (ye, yo) = (&mut l.mask_even[..n], &mut l.mask_odd[..n]);
+                    for ((ye, yo), p) in ye.iter_mut().zip(yo.iter_mut()).zip(y.chunks_exact(2)) {
+                        *ye = p[0];
+                        *yo = p[1];
+                    }
+                    if full < n {
+                        ye[n - 1] = y[2 * (n - 1)];
+                        yo[n - 1] = zero;
+                    }
+                    for i in 0..n {
+                        e[i] = if ye[i] > zero { e[i] } else { zero };
+                        o[i] = if yo[i] > zero { o[i] } else { zero };
+                    }
+                }
+                for i in 0..n {
+                    sum += e[i].to_f64() + o[i].to_f64();
+                }
             }
+            bias_grad[c] += sum;
             for r in 0..2 {
                 let (e, o) = (&l.even[r * tw..][..n], &l.odd[r * tw..][..n]);
                 let ex = &mut l.rows[4 * r * tw..][..4 * tw];
@@ -517,7 +566,7 @@ multiversion! {
     fn transform_input => transform_input_body(
         g: &ConvGeom,
         tiling: &Tiling,
-        x: &[T],
+        x: (&[T], Option<&[T]>),
         block: (usize, usize),
         v: &mut Vec<T>,
         l: &mut Lines<T>,
@@ -529,10 +578,11 @@ multiversion! {
     fn transform_output_grad => transform_output_grad_body(
         g: &ConvGeom,
         tiling: &Tiling,
-        dy: &[T],
+        dy: (&[T], Option<&[T]>),
         block: (usize, usize),
         dm: &mut Vec<T>,
         l: &mut Lines<T>,
+        bias_grad: &mut [f64],
     )
 }
 
@@ -563,6 +613,9 @@ impl<T> Default for Scratch<T> {
             m: Vec::new(),
             lines: Lines {
                 zero_row: Vec::new(),
+                masked: Vec::new(),
+                mask_even: Vec::new(),
+                mask_odd: Vec::new(),
                 rows: Vec::new(),
                 even: Vec::new(),
                 odd: Vec::new(),
@@ -577,7 +630,7 @@ fn forward_unit<T: WithDType>(
     g: &ConvGeom,
     tiling: &Tiling,
     (u, view): (&[T], KernelView),
-    x: &[T],
+    x: (&[T], Option<&[T]>),
     bias_relu: Option<&[T]>,
     y: &mut [T],
     s: &mut Scratch<T>,
@@ -619,25 +672,35 @@ pub(crate) fn forward<T: WithDType>(
     bias_relu: Option<&[T]>,
 ) -> Vec<T> {
     let u = filter_transform(w, g.c_out, g.c_in);
-    convolve(g, x, (&u, KernelView::Direct), bias_relu)
+    convolve(g, (x, None), (&u, KernelView::Direct), bias_relu)
 }
 
-/// Input gradient: the convolution of `dy` with `w` flipped in space and with its channel axes
-/// swapped, read from the transform of `w` itself ([`KernelView::FlippedTransposed`]).
-pub(crate) fn grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], w: &[T]) -> Vec<T> {
+/// Input gradient: the convolution of `dy` (times `[y > 0]` when the ReLU output `y` is
+/// given) with `w` flipped in space and with its channel axes swapped, read from the transform
+/// of `w` itself ([`KernelView::FlippedTransposed`]).
+pub(crate) fn grad_input<T: WithDType>(
+    g: &ConvGeom,
+    (dy, relu_out): (&[T], Option<&[T]>),
+    w: &[T],
+) -> Vec<T> {
     let u = filter_transform(w, g.c_out, g.c_in);
     let gt = ConvGeom {
         c_in: g.c_out,
         c_out: g.c_in,
         ..*g
     };
-    convolve(&gt, dy, (&u, KernelView::FlippedTransposed), None)
+    convolve(
+        &gt,
+        (dy, relu_out),
+        (&u, KernelView::FlippedTransposed),
+        None,
+    )
 }
 
 /// The batch loop shared by [`forward`] and [`grad_input`].
 fn convolve<T: WithDType>(
     g: &ConvGeom,
-    x: &[T],
+    (x, mask): (&[T], Option<&[T]>),
     kernel: (&[T], KernelView),
     bias_relu: Option<&[T]>,
 ) -> Vec<T> {
@@ -646,36 +709,57 @@ fn convolve<T: WithDType>(
     let tiling = Tiling::new(g, g.c_in + g.c_out);
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * out_image);
+    let mask_unit = |i: usize| mask.map(|m| &m[i * x_len..((i + 1) * x_len).min(m.len())]);
     if parallel {
         y.par_chunks_mut(y_len)
             .zip(x.par_chunks(x_len))
-            .for_each_init(Scratch::default, |s, (yu, xu)| {
-                forward_unit(g, &tiling, kernel, xu, bias_relu, yu, s, par)
+            .enumerate()
+            .for_each_init(Scratch::default, |s, (i, (yu, xu))| {
+                forward_unit(
+                    g,
+                    &tiling,
+                    kernel,
+                    (xu, mask_unit(i)),
+                    bias_relu,
+                    yu,
+                    s,
+                    par,
+                )
             });
     } else {
         let mut s = Scratch::default();
-        for (yu, xu) in y.chunks_mut(y_len).zip(x.chunks(x_len)) {
-            forward_unit(g, &tiling, kernel, xu, bias_relu, yu, &mut s, par);
+        for (i, (yu, xu)) in y.chunks_mut(y_len).zip(x.chunks(x_len)).enumerate() {
+            forward_unit(
+                g,
+                &tiling,
+                kernel,
+                (xu, mask_unit(i)),
+                bias_relu,
+                yu,
+                &mut s,
+                par,
+            );
         }
     }
     y
 }
 
 /// `dU += Σ over the unit's tiles of dM_ξ · V_ξᵀ`.
+#[allow(clippy::too_many_arguments)]
 fn grad_weight_unit<T: WithDType>(
     g: &ConvGeom,
     tiling: &Tiling,
     x: &[T],
-    dy: &[T],
-    du: &mut [T],
+    dy: (&[T], Option<&[T]>),
+    (du, db): (&mut [T], &mut [f64]),
     s: &mut Scratch<T>,
     par: gemm::Parallelism,
 ) {
-    let imgs = dy.len() / (g.c_out * g.ho * g.wo);
+    let imgs = dy.0.len() / (g.c_out * g.ho * g.wo);
     for (t0, t1) in tiling.blocks(imgs) {
         let nb = t1 - t0;
-        transform_input(g, tiling, x, (t0, t1), &mut s.v, &mut s.lines);
-        transform_output_grad(g, tiling, dy, (t0, t1), &mut s.m, &mut s.lines);
+        transform_input(g, tiling, (x, None), (t0, t1), &mut s.v, &mut s.lines);
+        transform_output_grad(g, tiling, dy, (t0, t1), &mut s.m, &mut s.lines, db);
         for xi in 0..16 {
             // SAFETY: dU_ξ is [c_out, c_in]; dM_ξ [c_out, nb]; V_ξᵀ is read from the
             // [c_in, nb] block with strides (1, nb).
@@ -705,45 +789,66 @@ fn written_zeros<T: WithDType>(len: usize) -> Vec<T> {
     v
 }
 
-/// Weight gradient, summed over the batch in a fixed order (see `conv_grad_weight`).
-pub(crate) fn grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) -> Vec<T> {
-    let zero = T::from_f64(0.0);
+/// Weight gradient, summed over the batch in a fixed order (see `conv_grad_weight`), and the
+/// per-channel sums of the output gradient (the bias gradient, in f64). With the ReLU output
+/// `relu_out`, the output gradient is `dy · [y > 0]`, applied as it is read.
+pub(crate) fn grad_weight<T: WithDType>(
+    g: &ConvGeom,
+    x: &[T],
+    (dy, relu_out): (&[T], Option<&[T]>),
+) -> (Vec<T>, Vec<f64>) {
     let len = 16 * g.c_out * g.c_in;
     let tiling = Tiling::new(g, g.c_in + g.c_out);
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * g.c_out * g.ho * g.wo);
-    let du = if parallel {
+    let mask_of =
+        |i: usize, len: usize| relu_out.map(|m| &m[i * len..((i + 1) * len).min(m.len())]);
+    let (du, db) = if parallel {
         let units = g.batch.div_ceil(per);
         let per_group = units.div_ceil(rayon::current_num_threads().max(1));
-        let partials: Vec<Vec<T>> = x
+        let partials: Vec<(Vec<T>, Vec<f64>)> = x
             .par_chunks(x_len * per_group)
             .zip(dy.par_chunks(y_len * per_group))
-            .map(|(xg, dyg)| {
-                let (mut du, mut s) = (written_zeros(len), Scratch::default());
-                for (xu, dyu) in xg.chunks(x_len).zip(dyg.chunks(y_len)) {
-                    grad_weight_unit(g, &tiling, xu, dyu, &mut du, &mut s, par);
+            .enumerate()
+            .map(|(group, (xg, dyg))| {
+                let mask = mask_of(group, y_len * per_group);
+                let (mut du, mut db, mut s) =
+                    (written_zeros(len), vec![0.0; g.c_out], Scratch::default());
+                for (i, (xu, dyu)) in xg.chunks(x_len).zip(dyg.chunks(y_len)).enumerate() {
+                    let mu = mask.map(|m| &m[i * y_len..((i + 1) * y_len).min(m.len())]);
+                    grad_weight_unit(g, &tiling, xu, (dyu, mu), (&mut du, &mut db), &mut s, par);
                 }
-                du
+                (du, db)
             })
             .collect();
         let mut parts = partials.into_iter();
-        let mut total = parts.next().unwrap_or_else(|| vec![zero; len]);
-        for part in parts {
+        let (mut du, mut db) = parts
+            .next()
+            .unwrap_or_else(|| (written_zeros(len), vec![0.0; g.c_out]));
+        for (part, part_db) in parts {
             // elementwise, so the sum order per element stays fixed
-            total
-                .par_chunks_mut(FILTER_CHUNK)
+            du.par_chunks_mut(FILTER_CHUNK)
                 .zip(part.par_chunks(FILTER_CHUNK))
                 .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(a, &b)| *a += b));
+            db.iter_mut().zip(part_db).for_each(|(a, b)| *a += b);
         }
-        total
+        (du, db)
     } else {
-        let (mut du, mut s) = (written_zeros(len), Scratch::default());
-        for (xu, dyu) in x.chunks(x_len).zip(dy.chunks(y_len)) {
-            grad_weight_unit(g, &tiling, xu, dyu, &mut du, &mut s, par);
+        let (mut du, mut db, mut s) = (written_zeros(len), vec![0.0; g.c_out], Scratch::default());
+        for (i, (xu, dyu)) in x.chunks(x_len).zip(dy.chunks(y_len)).enumerate() {
+            grad_weight_unit(
+                g,
+                &tiling,
+                xu,
+                (dyu, mask_of(i, y_len)),
+                (&mut du, &mut db),
+                &mut s,
+                par,
+            );
         }
-        du
+        (du, db)
     };
-    filter_transform_adjoint(&du, g.c_out, g.c_in)
+    (filter_transform_adjoint(&du, g.c_out, g.c_in), db)
 }
 
 #[cfg(test)]
@@ -797,12 +902,12 @@ mod tests {
                 ),
                 (
                     "grad input",
-                    grad_input(&g, &dy, &wt),
+                    grad_input(&g, (&dy, None), &wt),
                     im2col_grad_input(&g, &dy, &wt),
                 ),
                 (
                     "grad weight",
-                    grad_weight(&g, &x, &dy),
+                    grad_weight(&g, &x, (&dy, None)).0,
                     im2col_grad_weight(&g, &x, &dy),
                 ),
             ];

@@ -259,11 +259,16 @@ fn bit_identical_check(case: Case) -> Result<()> {
         .num_threads(4)
         .build()
         .expect("pool");
+    // the plain conv and the fused conv + bias + ReLU (whose backward sums the bias gradient
+    // inside the weight-gradient pass)
     let grad_w = || -> Result<Vec<f32>> {
         pool.install(|| {
             let y = conv2d(&x, &w, Some(&b), params(&case))?;
-            let g = y.sqr()?.sum_all()?.backward()?;
-            g.get(&w).expect("gw").flatten_all()?.to_vec1::<f32>()
+            let fused = viper_kernels::conv2d_bias_relu(&x, &w, &b, params(&case))?;
+            let g = (y.sqr()?.sum_all()? + fused.sqr()?.sum_all()?)?.backward()?;
+            let mut bits = g.get(&w).expect("gw").flatten_all()?.to_vec1::<f32>()?;
+            bits.extend(g.get(&b).expect("gb").to_vec1::<f32>()?);
+            Ok(bits)
         })
     };
     let first = grad_w()?;
