@@ -238,6 +238,42 @@ impl KernelView {
     }
 }
 
+/// `outs[k][i] = f([ins[0][i], …])[k]` for every `i`, through 16-element local arrays: the
+/// row slices all come from a few scratch buffers, and without this LLVM could not rule out
+/// their overlap and kept these loops scalar.
+#[inline(always)]
+fn lanewise<T: WithDType, const NI: usize, const NO: usize>(
+    ins: [&[T]; NI],
+    mut outs: [&mut [T]; NO],
+    f: impl Fn([T; NI]) -> [T; NO],
+) {
+    const W: usize = 16;
+    let zero = T::from_f64(0.0);
+    let n = outs.first().map_or(0, |o| o.len());
+    let full = n / W * W;
+    for start in (0..full).step_by(W) {
+        // fixed-size copies compile to vector moves
+        let a: [[T; W]; NI] =
+            std::array::from_fn(|k| ins[k][start..start + W].try_into().expect("a full chunk"));
+        let mut r = [[zero; W]; NO];
+        for i in 0..W {
+            let v = f(std::array::from_fn(|k| a[k][i]));
+            for (rk, vk) in r.iter_mut().zip(v) {
+                rk[i] = vk;
+            }
+        }
+        for (ok, rk) in outs.iter_mut().zip(&r) {
+            ok[start..start + W].copy_from_slice(rk);
+        }
+    }
+    for i in full..n {
+        let v = f(std::array::from_fn(|k| ins[k][i]));
+        for (ok, vk) in outs.iter_mut().zip(v) {
+            ok[i] = vk;
+        }
+    }
+}
+
 /// A run of tiles inside one tile row: image `j`, tile row `ty`, tile columns `tx0..tx1`,
 /// and the position of its first tile in the block.
 struct RowRun {
@@ -374,13 +410,10 @@ fn transform_input_body<T: WithDType>(
                 let (v0, rest) = v[at(4 * a)..].split_at_mut(at(4 * a + 1) - at(4 * a));
                 let (v1, rest) = rest.split_at_mut(at(4 * a + 2) - at(4 * a + 1));
                 let (v2, v3) = rest.split_at_mut(at(4 * a + 3) - at(4 * a + 2));
-                let (v0, v1, v2, v3) = (&mut v0[..n], &mut v1[..n], &mut v2[..n], &mut v3[..n]);
-                for i in 0..n {
-                    v0[i] = e0[i] - e1[i];
-                    v1[i] = o0[i] + e1[i];
-                    v2[i] = e1[i] - o0[i];
-                    v3[i] = o0[i] - o1[i];
-                }
+                let outs = [&mut v0[..n], &mut v1[..n], &mut v2[..n], &mut v3[..n]];
+                lanewise([e0, e1, o0, o1], outs, |[e0, e1, o0, o1]| {
+                    [e0 - e1, o0 + e1, e1 - o0, o0 - o1]
+                });
             }
         }
     }
@@ -462,30 +495,17 @@ fn transform_output_grad_body<T: WithDType>(
                 let (x0, rest) = ex.split_at_mut(tw);
                 let (x1, rest) = rest.split_at_mut(tw);
                 let (x2, x3) = rest.split_at_mut(tw);
-                let (x0, x1, x2, x3) = (&mut x0[..n], &mut x1[..n], &mut x2[..n], &mut x3[..n]);
-                for i in 0..n {
-                    x0[i] = e[i];
-                    x1[i] = e[i] + o[i];
-                    x2[i] = e[i] - o[i];
-                    x3[i] = zero - o[i];
-                }
+                let outs = [&mut x0[..n], &mut x1[..n], &mut x2[..n], &mut x3[..n]];
+                lanewise([e, o], outs, |[e, o]| [e, e + o, e - o, zero - o]);
             }
             for b in 0..4 {
                 let (c0, c1) = (&l.rows[b * tw..][..n], &l.rows[(4 + b) * tw..][..n]);
                 let at = |a: usize| ((4 * a + b) * g.c_out + c) * nb + run.at;
-                dm[at(0)..][..n].copy_from_slice(c0);
-                let d1 = &mut dm[at(1)..][..n];
-                for i in 0..n {
-                    d1[i] = c0[i] + c1[i];
-                }
-                let d2 = &mut dm[at(2)..][..n];
-                for i in 0..n {
-                    d2[i] = c0[i] - c1[i];
-                }
-                let d3 = &mut dm[at(3)..][..n];
-                for i in 0..n {
-                    d3[i] = zero - c1[i];
-                }
+                let (d0, rest) = dm[at(0)..].split_at_mut(at(1) - at(0));
+                let (d1, rest) = rest.split_at_mut(at(2) - at(1));
+                let (d2, d3) = rest.split_at_mut(at(3) - at(2));
+                let outs = [&mut d0[..n], &mut d1[..n], &mut d2[..n], &mut d3[..n]];
+                lanewise([c0, c1], outs, |[p, q]| [p, p + q, p - q, zero - q]);
             }
         }
     }
@@ -517,20 +537,18 @@ fn write_output_body<T: WithDType>(
             for b in 0..4 {
                 let (m0, m1, m2, m3) = (mrow(b), mrow(4 + b), mrow(8 + b), mrow(12 + b));
                 let (s0, s1) = l.rows.split_at_mut(4 * tw);
-                let (s0, s1) = (&mut s0[b * tw..][..n], &mut s1[b * tw..][..n]);
-                for i in 0..n {
-                    s0[i] = m0[i] + m1[i] + m2[i];
-                    s1[i] = m1[i] - m2[i] - m3[i];
-                }
+                let outs = [&mut s0[b * tw..][..n], &mut s1[b * tw..][..n]];
+                lanewise([m0, m1, m2, m3], outs, |[m0, m1, m2, m3]| {
+                    [m0 + m1 + m2, m1 - m2 - m3]
+                });
             }
             for a in 0..2 {
                 let s = |b: usize| &l.rows[(4 * a + b) * tw..][..n];
                 let (s0, s1, s2, s3) = (s(0), s(1), s(2), s(3));
-                let (e, o) = (&mut l.even[a * tw..][..n], &mut l.odd[a * tw..][..n]);
-                for i in 0..n {
-                    e[i] = s0[i] + s1[i] + s2[i];
-                    o[i] = s1[i] - s2[i] - s3[i];
-                }
+                let outs = [&mut l.even[a * tw..][..n], &mut l.odd[a * tw..][..n]];
+                lanewise([s0, s1, s2, s3], outs, |[s0, s1, s2, s3]| {
+                    [s0 + s1 + s2, s1 - s2 - s3]
+                });
             }
             let dst = &mut y[(run.j * g.c_out + c) * plane..][..plane];
             for a in 0..2 {
