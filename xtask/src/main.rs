@@ -34,6 +34,7 @@ enum Task {
 
 fn main() -> anyhow::Result<()> {
     viper_kernels::run_candle_elementwise_ops_inline();
+    viper_kernels::keep_freed_memory_for_reuse();
     match Cli::parse().task {
         Task::BenchTable(args) => bench_table::run_table(
             &args,

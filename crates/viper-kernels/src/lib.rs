@@ -44,6 +44,25 @@ pub fn run_candle_elementwise_ops_inline() {
     }
 }
 
+/// Keeps freed memory in the process for reuse instead of returning it to the system (glibc
+/// only; elsewhere a no-op). Call it first thing in `main`.
+///
+/// Why: a training step allocates and frees hundreds of megabytes of activations, gradients and
+/// transform buffers. glibc serves blocks above its mmap threshold with fresh pages from the
+/// kernel each time, so every step paid about 240 000 page faults (zeroing included) on the
+/// VGG-19 reference step. With mmap off and no trimming the same step takes 38 000 faults, 9 %
+/// less CPU time and 8 % less wall time (`cargo xtask bench-train`, 3 alternating runs). The
+/// price is that the peak heap stays reserved until the process ends.
+pub fn keep_freed_memory_for_reuse() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; it is called before other threads run.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
 /// Whether the custom CPU kernels handle this tensor (CPU device, f32 or f64).
 pub fn uses_custom_kernels(t: &Tensor) -> bool {
     matches!(t.device(), Device::Cpu) && matches!(t.dtype(), DType::F32 | DType::F64)

@@ -37,6 +37,7 @@ enum Command {
 
 fn main() -> ExitCode {
     viper_kernels::run_candle_elementwise_ops_inline();
+    viper_kernels::keep_freed_memory_for_reuse();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Metrics(args) => cli::metrics::run(args),
