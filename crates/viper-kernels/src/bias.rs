@@ -144,36 +144,28 @@ pub(crate) fn relu_mask_and_bias_grad(y: &Tensor, dy: &Tensor) -> Result<(Tensor
     let (candle_core::Storage::Cpu(ys), candle_core::Storage::Cpu(gs)) = (&*ys, &*gs) else {
         candle_core::bail!("relu backward: the fused kernel runs on the CPU only")
     };
-    fn run<T: WithDType>(y: &[T], dy: &[T], dims: (usize, usize, usize)) -> (Vec<T>, Vec<T>) {
-        let (dz, sums) = relu_mask_and_channel_sums(y, dy, dims);
-        (dz, sums.into_iter().map(T::from_f64).collect())
+    let (dev, shape) = (y.device(), y.shape());
+    fn masked<T: WithDType>(
+        (ys, yl): (&CpuStorage, &Layout),
+        (gs, gl): (&CpuStorage, &Layout),
+        dims: (usize, usize, usize),
+        (shape, dev): (&Shape, &candle_core::Device),
+    ) -> Result<(Tensor, Tensor)> {
+        let (dz, sums) = relu_mask_and_channel_sums(
+            contiguous_slice::<T>(ys, yl, "relu output")?,
+            contiguous_slice::<T>(gs, gl, "relu output gradient")?,
+            dims,
+        );
+        let db: Vec<T> = sums.into_iter().map(T::from_f64).collect();
+        Ok((
+            Tensor::from_vec(dz, shape, dev)?,
+            Tensor::from_vec(db, dims.1, dev)?,
+        ))
     }
-    let dev = y.device();
-    let dims = (n, c, plane);
-    let shape = y.shape().clone();
+    let (inputs, dims, out) = (((ys, yl), (gs, gl)), (n, c, plane), (shape, dev));
     match crate::storage::float_dtype(ys, gs, "relu backward")? {
-        DType::F32 => {
-            let (dz, db) = run(
-                contiguous_slice::<f32>(ys, yl, "relu output")?,
-                contiguous_slice::<f32>(gs, gl, "relu output gradient")?,
-                dims,
-            );
-            Ok((
-                Tensor::from_vec(dz, shape, dev)?,
-                Tensor::from_vec(db, c, dev)?,
-            ))
-        }
-        _ => {
-            let (dz, db) = run(
-                contiguous_slice::<f64>(ys, yl, "relu output")?,
-                contiguous_slice::<f64>(gs, gl, "relu output gradient")?,
-                dims,
-            );
-            Ok((
-                Tensor::from_vec(dz, shape, dev)?,
-                Tensor::from_vec(db, c, dev)?,
-            ))
-        }
+        DType::F32 => masked::<f32>(inputs.0, inputs.1, dims, out),
+        _ => masked::<f64>(inputs.0, inputs.1, dims, out),
     }
 }
 
