@@ -289,6 +289,79 @@ pub(crate) fn plan(g: &ConvGeom) -> (usize, bool, gemm::Parallelism) {
     }
 }
 
+/// Unit `i` of `len` elements of `v` (the last unit may be shorter).
+pub(crate) fn unit<T>(v: &[T], i: usize, len: usize) -> &[T] {
+    &v[i * len..((i + 1) * len).min(v.len())]
+}
+
+/// Runs `f(i, out_i, scratch)` for each `unit_len`-element unit `out_i` of `out`: spread over
+/// the rayon pool (one scratch per worker) when `parallel`, else in turn with one scratch.
+pub(crate) fn for_each_unit<T: Send, S: Default>(
+    out: &mut [T],
+    unit_len: usize,
+    parallel: bool,
+    f: impl Fn(usize, &mut [T], &mut S) + Sync + Send,
+) {
+    if parallel {
+        out.par_chunks_mut(unit_len)
+            .enumerate()
+            .for_each_init(S::default, |s, (i, o)| f(i, o, s));
+    } else {
+        let mut s = S::default();
+        for (i, o) in out.chunks_mut(unit_len).enumerate() {
+            f(i, o, &mut s);
+        }
+    }
+}
+
+/// Sums `add_unit(i, acc)` over units `0..units` so that a fixed thread count gives the same
+/// bits every run: the units are cut into fixed contiguous groups (one per thread when
+/// `parallel`, else a single group on this thread), each group accumulates into its own
+/// `new()` in unit order, and `merge` folds the groups in group order. (rayon's `fold` groups
+/// by work stealing, which made the sum, and so training, differ from run to run.)
+pub(crate) fn sum_in_fixed_groups<A: Send>(
+    units: usize,
+    parallel: bool,
+    new: impl Fn() -> A + Sync,
+    add_unit: impl Fn(usize, &mut A) + Sync,
+    merge: impl Fn(&mut A, A),
+) -> A {
+    let threads = if parallel {
+        rayon::current_num_threads().max(1)
+    } else {
+        1
+    };
+    let per_group = units.div_ceil(threads).max(1);
+    let group = |gi: usize| {
+        let mut acc = new();
+        for i in gi * per_group..((gi + 1) * per_group).min(units) {
+            add_unit(i, &mut acc);
+        }
+        acc
+    };
+    let groups = units.div_ceil(per_group);
+    let partials: Vec<A> = if parallel {
+        (0..groups).into_par_iter().map(group).collect()
+    } else {
+        (0..groups).map(group).collect()
+    };
+    let mut parts = partials.into_iter();
+    let mut total = parts.next().unwrap_or_else(&new);
+    for part in parts {
+        merge(&mut total, part);
+    }
+    total
+}
+
+/// `len` zeros, written rather than taken from fresh zero pages: an accumulating GEMM reads
+/// before it writes, which on never-touched pages costs a copy-on-write fault and a TLB
+/// shootdown per page.
+pub(crate) fn written_zeros<T: WithDType>(len: usize) -> Vec<T> {
+    let mut v = Vec::with_capacity(len);
+    v.resize(len, T::from_f64(0.0));
+    v
+}
+
 /// Copies the `[C_out, hw]` blocks of consecutive images into one `[C_out, imgs·hw]` matrix.
 fn pack_images<T: WithDType>(g: &ConvGeom, images: &[T], packed: &mut Vec<T>) {
     let (hw, out) = (g.ho * g.wo, g.out_image());
@@ -600,18 +673,9 @@ pub(crate) fn im2col_forward<T: WithDType>(
     }
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.in_image(), per * g.out_image());
-    if parallel {
-        y.par_chunks_mut(y_len)
-            .zip(x.par_chunks(x_len))
-            .for_each_init(Scratch::default, |s, (yu, xu)| {
-                forward_unit(g, xu, wt, bias_relu, yu, s, par)
-            });
-    } else {
-        let mut s = Scratch::default();
-        for (yu, xu) in y.chunks_mut(y_len).zip(x.chunks(x_len)) {
-            forward_unit(g, xu, wt, bias_relu, yu, &mut s, par);
-        }
-    }
+    for_each_unit(&mut y, y_len, parallel, |i, yu, s| {
+        forward_unit(g, unit(x, i, x_len), wt, bias_relu, yu, s, par)
+    });
     y
 }
 
@@ -623,18 +687,9 @@ pub(crate) fn im2col_grad_input<T: WithDType>(g: &ConvGeom, dy: &[T], wt: &[T]) 
     }
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.in_image(), per * g.out_image());
-    if parallel {
-        dx.par_chunks_mut(x_len)
-            .zip(dy.par_chunks(y_len))
-            .for_each_init(Scratch::default, |s, (dxu, dyu)| {
-                grad_input_unit(g, dyu, wt, dxu, s, par)
-            });
-    } else {
-        let mut s = Scratch::default();
-        for (dxu, dyu) in dx.chunks_mut(x_len).zip(dy.chunks(y_len)) {
-            grad_input_unit(g, dyu, wt, dxu, &mut s, par);
-        }
-    }
+    for_each_unit(&mut dx, x_len, parallel, |i, dxu, s| {
+        grad_input_unit(g, unit(dy, i, y_len), wt, dxu, s, par)
+    });
     dx
 }
 
@@ -647,34 +702,12 @@ pub(crate) fn im2col_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) 
     }
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.in_image(), per * g.out_image());
-    if parallel {
-        // A fixed partition of the units into one contiguous group per thread, summed in group
-        // order: rayon's `fold` groups by work stealing, which made the sum (and so training)
-        // differ from run to run.
-        let units = g.batch.div_ceil(per);
-        let per_group = units.div_ceil(rayon::current_num_threads().max(1));
-        let partials: Vec<Vec<T>> = x
-            .par_chunks(x_len * per_group)
-            .zip(dy.par_chunks(y_len * per_group))
-            .map(|(xg, dyg)| {
-                let (mut dw, mut s) = (vec![zero; len], Scratch::default());
-                for (xu, dyu) in xg.chunks(x_len).zip(dyg.chunks(y_len)) {
-                    grad_weight_unit(g, xu, dyu, &mut dw, &mut s, par);
-                }
-                dw
-            })
-            .collect();
-        let mut parts = partials.into_iter();
-        let mut total = parts.next().unwrap_or_else(|| vec![zero; len]);
-        for part in parts {
-            total.iter_mut().zip(&part).for_each(|(a, &b)| *a += b);
-        }
-        total
-    } else {
-        let (mut dw, mut s) = (vec![zero; len], Scratch::default());
-        for (xu, dyu) in x.chunks(x_len).zip(dy.chunks(y_len)) {
-            grad_weight_unit(g, xu, dyu, &mut dw, &mut s, par);
-        }
-        dw
-    }
+    let (dw, _) = sum_in_fixed_groups(
+        g.batch.div_ceil(per),
+        parallel,
+        || (written_zeros(len), Scratch::default()),
+        |i, (dw, s)| grad_weight_unit(g, unit(x, i, x_len), unit(dy, i, y_len), dw, s, par),
+        |(total, _), (part, _)| total.iter_mut().zip(&part).for_each(|(a, &b)| *a += b),
+    );
+    dw
 }

@@ -16,7 +16,9 @@
 //! numbered image by image, then row by row; a block is a range of those numbers, small enough
 //! that its `V` and `M` stay in L2 while the 16 GEMMs run.
 
-use crate::conv_kernels::{gemm_into, plan, ConvGeom};
+use crate::conv_kernels::{
+    for_each_unit, gemm_into, plan, sum_in_fixed_groups, unit, written_zeros, ConvGeom,
+};
 use crate::simd::multiversion;
 use candle_core::WithDType;
 use rayon::prelude::*;
@@ -727,38 +729,10 @@ fn convolve<T: WithDType>(
     let tiling = Tiling::new(g, g.c_in + g.c_out);
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * out_image);
-    let mask_unit = |i: usize| mask.map(|m| &m[i * x_len..((i + 1) * x_len).min(m.len())]);
-    if parallel {
-        y.par_chunks_mut(y_len)
-            .zip(x.par_chunks(x_len))
-            .enumerate()
-            .for_each_init(Scratch::default, |s, (i, (yu, xu))| {
-                forward_unit(
-                    g,
-                    &tiling,
-                    kernel,
-                    (xu, mask_unit(i)),
-                    bias_relu,
-                    yu,
-                    s,
-                    par,
-                )
-            });
-    } else {
-        let mut s = Scratch::default();
-        for (i, (yu, xu)) in y.chunks_mut(y_len).zip(x.chunks(x_len)).enumerate() {
-            forward_unit(
-                g,
-                &tiling,
-                kernel,
-                (xu, mask_unit(i)),
-                bias_relu,
-                yu,
-                &mut s,
-                par,
-            );
-        }
-    }
+    for_each_unit(&mut y, y_len, parallel, |i, yu, s| {
+        let xu = (unit(x, i, x_len), mask.map(|m| unit(m, i, x_len)));
+        forward_unit(g, &tiling, kernel, xu, bias_relu, yu, s, par)
+    });
     y
 }
 
@@ -798,15 +772,6 @@ fn grad_weight_unit<T: WithDType>(
     }
 }
 
-/// `len` zeros, written rather than taken from fresh zero pages: the accumulating GEMM reads
-/// before it writes, which on never-touched pages costs a copy-on-write fault and a TLB
-/// shootdown per page.
-fn written_zeros<T: WithDType>(len: usize) -> Vec<T> {
-    let mut v = Vec::with_capacity(len);
-    v.resize(len, T::from_f64(0.0));
-    v
-}
-
 /// Weight gradient, summed over the batch in a fixed order (see `conv_grad_weight`), and the
 /// per-channel sums of the output gradient (the bias gradient, in f64). With the ReLU output
 /// `relu_out`, the output gradient is `dy · [y > 0]`, applied as it is read.
@@ -819,53 +784,22 @@ pub(crate) fn grad_weight<T: WithDType>(
     let tiling = Tiling::new(g, g.c_in + g.c_out);
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * g.c_out * g.ho * g.wo);
-    let mask_of =
-        |i: usize, len: usize| relu_out.map(|m| &m[i * len..((i + 1) * len).min(m.len())]);
-    let (du, db) = if parallel {
-        let units = g.batch.div_ceil(per);
-        let per_group = units.div_ceil(rayon::current_num_threads().max(1));
-        let partials: Vec<(Vec<T>, Vec<f64>)> = x
-            .par_chunks(x_len * per_group)
-            .zip(dy.par_chunks(y_len * per_group))
-            .enumerate()
-            .map(|(group, (xg, dyg))| {
-                let mask = mask_of(group, y_len * per_group);
-                let (mut du, mut db, mut s) =
-                    (written_zeros(len), vec![0.0; g.c_out], Scratch::default());
-                for (i, (xu, dyu)) in xg.chunks(x_len).zip(dyg.chunks(y_len)).enumerate() {
-                    let mu = mask.map(|m| &m[i * y_len..((i + 1) * y_len).min(m.len())]);
-                    grad_weight_unit(g, &tiling, xu, (dyu, mu), (&mut du, &mut db), &mut s, par);
-                }
-                (du, db)
-            })
-            .collect();
-        let mut parts = partials.into_iter();
-        let (mut du, mut db) = parts
-            .next()
-            .unwrap_or_else(|| (written_zeros(len), vec![0.0; g.c_out]));
-        for (part, part_db) in parts {
+    let (du, db, _) = sum_in_fixed_groups(
+        g.batch.div_ceil(per),
+        parallel,
+        || (written_zeros(len), vec![0.0; g.c_out], Scratch::default()),
+        |i, (du, db, s)| {
+            let dyu = (unit(dy, i, y_len), relu_out.map(|m| unit(m, i, y_len)));
+            grad_weight_unit(g, &tiling, unit(x, i, x_len), dyu, (du, db), s, par)
+        },
+        |(du, db, _), (part, part_db, _)| {
             // elementwise, so the sum order per element stays fixed
             du.par_chunks_mut(FILTER_CHUNK)
                 .zip(part.par_chunks(FILTER_CHUNK))
                 .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(a, &b)| *a += b));
             db.iter_mut().zip(part_db).for_each(|(a, b)| *a += b);
-        }
-        (du, db)
-    } else {
-        let (mut du, mut db, mut s) = (written_zeros(len), vec![0.0; g.c_out], Scratch::default());
-        for (i, (xu, dyu)) in x.chunks(x_len).zip(dy.chunks(y_len)).enumerate() {
-            grad_weight_unit(
-                g,
-                &tiling,
-                xu,
-                (dyu, mask_of(i, y_len)),
-                (&mut du, &mut db),
-                &mut s,
-                par,
-            );
-        }
-        (du, db)
-    };
+        },
+    );
     (filter_transform_adjoint(&du, g.c_out, g.c_in), db)
 }
 
