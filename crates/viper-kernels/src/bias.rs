@@ -4,7 +4,7 @@
 //! Tensors are `[N, C, ...]` (channel axis 1, any trailing spatial axes).
 
 use crate::conv::by_float_dtype;
-use crate::storage::contiguous_slice;
+use crate::storage::{contiguous_slice, with_cpu_slices};
 use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType,
 };
@@ -138,34 +138,26 @@ pub(crate) fn relu_mask_and_bias_grad(y: &Tensor, dy: &Tensor) -> Result<(Tensor
             dy.dims()
         )
     }
-    let (n, c, plane) = split_dims(y.dims(), "relu backward")?;
-    let (ys, yl) = y.storage_and_layout();
-    let (gs, gl) = dy.storage_and_layout();
-    let (candle_core::Storage::Cpu(ys), candle_core::Storage::Cpu(gs)) = (&*ys, &*gs) else {
-        candle_core::bail!("relu backward: the fused kernel runs on the CPU only")
-    };
-    let (dev, shape) = (y.device(), y.shape());
+    let dims = split_dims(y.dims(), "relu backward")?;
     fn masked<T: WithDType>(
-        (ys, yl): (&CpuStorage, &Layout),
-        (gs, gl): (&CpuStorage, &Layout),
+        y: &Tensor,
+        dy: &Tensor,
         dims: (usize, usize, usize),
-        (shape, dev): (&Shape, &candle_core::Device),
     ) -> Result<(Tensor, Tensor)> {
-        let (dz, sums) = relu_mask_and_channel_sums(
-            contiguous_slice::<T>(ys, yl, "relu output")?,
-            contiguous_slice::<T>(gs, gl, "relu output gradient")?,
-            dims,
-        );
+        let names = ["relu output", "relu output gradient"];
+        let (dz, sums) = with_cpu_slices::<T, _, 2>([y, dy], names, |[ys, dys]| {
+            relu_mask_and_channel_sums(ys, dys, dims)
+        })?;
         let db: Vec<T> = sums.into_iter().map(T::from_f64).collect();
         Ok((
-            Tensor::from_vec(dz, shape, dev)?,
-            Tensor::from_vec(db, dims.1, dev)?,
+            Tensor::from_vec(dz, y.shape(), y.device())?,
+            Tensor::from_vec(db, dims.1, y.device())?,
         ))
     }
-    let (inputs, dims, out) = (((ys, yl), (gs, gl)), (n, c, plane), (shape, dev));
-    match crate::storage::float_dtype(ys, gs, "relu backward")? {
-        DType::F32 => masked::<f32>(inputs.0, inputs.1, dims, out),
-        _ => masked::<f64>(inputs.0, inputs.1, dims, out),
+    match y.dtype() {
+        DType::F32 => masked::<f32>(&y, &dy, dims),
+        DType::F64 => masked::<f64>(&y, &dy, dims),
+        other => candle_core::bail!("relu backward: unsupported {other:?} (f32/f64 only)"),
     }
 }
 

@@ -1,11 +1,11 @@
 //! Conv2d as candle custom ops: forward, input gradient and weight gradient, each on
-//! im2col + GEMM ([`crate::conv_kernels`]). The backward of the forward op calls the two
-//! gradient ops, so a training step never touches candle's `conv_transpose2d`.
+//! Winograd or im2col + GEMM ([`crate::conv_kernels`] chooses). The backward of the forward op
+//! calls the two gradient ops, so a training step never touches candle's `conv_transpose2d`.
 
 use crate::conv_kernels::{
     conv_bias_relu_backward, conv_forward, conv_grad_input, conv_grad_weight, ConvGeom,
 };
-use crate::storage::contiguous_slice;
+use crate::storage::{contiguous_slice, with_cpu_slices};
 use candle_core::{
     CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
 };
@@ -250,22 +250,15 @@ fn fused_backward<T: WithDType>(
     want_dx: bool,
     (x_shape, w_shape, b_shape): (&Shape, &Shape, &Shape),
 ) -> Result<(Option<Tensor>, Tensor, Tensor)> {
-    let guards = [x, w, y, dy].map(|t| t.storage_and_layout());
-    let mut slices = Vec::with_capacity(4);
-    for ((storage, layout), what) in
-        guards
-            .iter()
-            .zip(["input", "kernel", "output", "output gradient"])
-    {
-        let candle_core::Storage::Cpu(cpu) = &**storage else {
-            candle_core::bail!("viper-conv2d-bias-relu backward: {what} is not on the CPU")
-        };
-        slices.push(contiguous_slice::<T>(cpu, layout, what)?);
-    }
-    let [xs, ws, ys, dys] = slices[..] else {
-        unreachable!("four tensors")
-    };
-    let (dx, dw, db) = conv_bias_relu_backward(g, (xs, ws), (ys, dys), want_dx);
+    let names = [
+        "conv2d input",
+        "conv2d kernel",
+        "conv2d output",
+        "conv2d output gradient",
+    ];
+    let (dx, dw, db) = with_cpu_slices::<T, _, 4>([x, w, y, dy], names, |[xs, ws, ys, dys]| {
+        conv_bias_relu_backward(g, (xs, ws), (ys, dys), want_dx)
+    })?;
     let dev = x.device();
     Ok((
         dx.map(|v| Tensor::from_vec(v, x_shape, dev)).transpose()?,

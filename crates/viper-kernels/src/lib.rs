@@ -5,9 +5,12 @@
 //! `max_pool2d` backward scales the gradient by 1/4, and its elementwise backward passes cost
 //! more than their forward passes (`/work/shared/reference/rust-stack.md` §2, §5). Here:
 //!
-//! * [`conv2d`]: im2col over tiles of output rows + `gemm` (the GEMM candle itself uses), for
-//!   the forward, the input gradient (`col2im(Wᵀ·dy)`) and the weight gradient
-//!   (`dy·im2col(x)ᵀ`); images are spread over the rayon pool.
+//! * [`conv2d`] / [`conv2d_bias_relu`]: 3×3 stride-1 pad-1 convolutions with ≥ 16 channels on
+//!   Winograd F(2×2, 3×3) (16 GEMMs per block of tiles, for the forward and both gradients);
+//!   every other shape on im2col over tiles of output rows + `gemm` (the GEMM candle itself
+//!   uses): forward, input gradient `col2im(Wᵀ·dy)`, weight gradient `dy·im2col(x)ᵀ`. Images
+//!   are spread over the rayon pool. The fused op's backward applies the ReLU mask while it
+//!   reads `dy`.
 //! * [`max_pool2x2`]: saves the argmax of each window; the backward scatters the gradient to it.
 //! * [`bias_relu`] / [`bias_add`]: the backward masks with `y > 0` and sums per channel.
 //!

@@ -49,8 +49,9 @@ struct Tiling {
 }
 
 impl Tiling {
-    fn new(g: &ConvGeom, channels: usize) -> Tiling {
-        let block = (BLOCK_ELEMS / (16 * channels.max(1))).max(MIN_BLOCK_TILES);
+    fn new(g: &ConvGeom) -> Tiling {
+        // a block holds V (c_in rows per position) and M (c_out rows)
+        let block = (BLOCK_ELEMS / (16 * (g.c_in + g.c_out).max(1))).max(MIN_BLOCK_TILES);
         Tiling {
             th: g.ho.div_ceil(2),
             tw: g.wo.div_ceil(2),
@@ -458,29 +459,24 @@ fn transform_output_grad_body<T: WithDType>(
                     o.fill(zero);
                     continue;
                 }
-                let span = oy * g.wo + 2 * run.tx0..(oy + 1) * g.wo;
-                let row = &src[span.clone()];
-                for ((e, o), p) in e.iter_mut().zip(o.iter_mut()).zip(row.chunks_exact(2)) {
-                    *e = p[0];
-                    *o = p[1];
-                }
-                if full < n {
-                    // the last tile of an odd-width row has one column
-                    e[n - 1] = row[2 * (n - 1)];
-                    o[n - 1] = zero;
-                }
-                if let Some(y) = ysrc {
-                    // dy · [y > 0]: the ReLU backward, applied as the values are read
-                    let y = &y[span];
-                    let (ye, yo) = (&mut l.mask_even[..n], &mut l.mask_odd[..n]);
-                    for ((ye, yo), p) in ye.iter_mut().zip(yo.iter_mut()).zip(y.chunks_exact(2)) {
-                        *ye = p[0];
-                        *yo = p[1];
+                // even and odd columns of the row's tiles; the last tile of an odd-width row
+                // has one column
+                let split = |row: &[T], e: &mut [T], o: &mut [T]| {
+                    for ((e, o), p) in e.iter_mut().zip(o.iter_mut()).zip(row.chunks_exact(2)) {
+                        *e = p[0];
+                        *o = p[1];
                     }
                     if full < n {
-                        ye[n - 1] = y[2 * (n - 1)];
-                        yo[n - 1] = zero;
+                        e[n - 1] = row[2 * (n - 1)];
+                        o[n - 1] = zero;
                     }
+                };
+                let span = oy * g.wo + 2 * run.tx0..(oy + 1) * g.wo;
+                split(&src[span.clone()], e, o);
+                if let Some(y) = ysrc {
+                    // dy · [y > 0]: the ReLU backward, applied as the values are read
+                    let (ye, yo) = (&mut l.mask_even[..n], &mut l.mask_odd[..n]);
+                    split(&y[span], ye, yo);
                     for i in 0..n {
                         e[i] = if ye[i] > zero { e[i] } else { zero };
                         o[i] = if yo[i] > zero { o[i] } else { zero };
@@ -726,7 +722,7 @@ fn convolve<T: WithDType>(
 ) -> Vec<T> {
     let out_image = g.c_out * g.ho * g.wo;
     let mut y = vec![T::from_f64(0.0); g.batch * out_image];
-    let tiling = Tiling::new(g, g.c_in + g.c_out);
+    let tiling = Tiling::new(g);
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * out_image);
     for_each_unit(&mut y, y_len, parallel, |i, yu, s| {
@@ -781,7 +777,7 @@ pub(crate) fn grad_weight<T: WithDType>(
     (dy, relu_out): (&[T], Option<&[T]>),
 ) -> (Vec<T>, Vec<f64>) {
     let len = 16 * g.c_out * g.c_in;
-    let tiling = Tiling::new(g, g.c_in + g.c_out);
+    let tiling = Tiling::new(g);
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * g.c_out * g.ho * g.wo);
     let (du, db, _) = sum_in_fixed_groups(
