@@ -232,8 +232,14 @@ enum StepOutcome {
 }
 
 impl Trainer {
-    /// Builds a fresh trainer for `spec` (nothing trained yet).
-    fn new(spec: RunSpec, dir: RunDir, options: TrainOptions) -> anyhow::Result<Self> {
+    /// Builds a fresh trainer for `spec` (nothing trained yet) on `device`
+    /// (`options.device`, opened by the caller).
+    fn new(
+        spec: RunSpec,
+        dir: RunDir,
+        options: TrainOptions,
+        device: Device,
+    ) -> anyhow::Result<Self> {
         let sequence = EnvSequence::open(&spec)?;
         let epochs = sequence.epochs();
         let profile = ModelProfile::load(&spec.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -241,7 +247,6 @@ impl Trainer {
             .aggregator
             .parse()
             .map_err(|e: String| anyhow::anyhow!(e))?;
-        let device = options.device.open()?;
         let model = Model::new(&profile, aggregator, spec.seed, DType::F32, &device)?;
         if let Some(init) = &spec.init {
             load_init(&model, init)?;
@@ -666,10 +671,10 @@ pub fn train(spec: RunSpec, dir: &Path, options: TrainOptions) -> anyhow::Result
         );
     }
     // before anything is written, so that a missing GPU leaves no half-made run behind
-    options.device.open()?;
+    let device = options.device.open()?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     crate::atomic::write_json(&run_dir.spec(), &spec)?;
-    let mut trainer = Trainer::new(spec, run_dir, options)?;
+    let mut trainer = Trainer::new(spec, run_dir, options, device)?;
     trainer.log(&format!(
         "start: method {} hash {}",
         trainer.spec.method.name,
@@ -690,7 +695,8 @@ pub fn resume(dir: &Path, options: TrainOptions) -> anyhow::Result<RunResult> {
     if run_dir.result().exists() {
         return run_dir.read_result();
     }
-    let mut trainer = Trainer::new(spec, run_dir, options)?;
+    let device = options.device.open()?;
+    let mut trainer = Trainer::new(spec, run_dir, options, device)?;
     trainer.load_checkpoint()?;
     trainer.log(&format!("resume at {:?}", trainer.progress.position()));
     trainer.run()
