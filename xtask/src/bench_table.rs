@@ -34,6 +34,10 @@ pub struct TableArgs {
     /// Only collect finished runs into the table (after running the cells elsewhere).
     #[arg(long)]
     pub collect: bool,
+    /// Run this `viper` binary instead of building the release one (CI passes the one
+    /// `cargo test` already built, to spare a third full compile).
+    #[arg(long, value_name = "PATH")]
+    pub viper_bin: Option<PathBuf>,
 }
 
 /// What every table task resolves before it plans cells: the `viper` binary (built unless only
@@ -53,10 +57,13 @@ impl TableSetup {
     /// Resolves the binary and the data root of `args`.
     pub fn new(args: &TableArgs) -> anyhow::Result<Self> {
         let workspace = cells::workspace_root();
-        let viper = if args.collect {
-            workspace.join("target/release/viper")
-        } else {
-            cells::build_viper(&workspace)?
+        let viper = match &args.viper_bin {
+            Some(bin) if !bin.is_file() => bail!("--viper-bin {}: no such file", bin.display()),
+            Some(bin) => bin
+                .canonicalize()
+                .with_context(|| format!("resolving {}", bin.display()))?,
+            None if args.collect => workspace.join("target/release/viper"),
+            None => cells::build_viper(&workspace)?,
         };
         let data_root = match &args.data_root {
             Some(d) => d.clone(),
@@ -251,4 +258,47 @@ pub fn run_table(
     println!("{}", table.markdown());
     write_outputs(&table, stem)?;
     Ok(table)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(extra: &[&str]) -> TableArgs {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: TableArgs,
+        }
+        Cli::parse_from(std::iter::once("xtask").chain(extra.iter().copied())).args
+    }
+
+    #[test]
+    fn a_missing_viper_bin_is_an_error_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("no-viper");
+        let args = parse(&["--viper-bin", missing.to_str().unwrap()]);
+        let err = TableSetup::new(&args)
+            .err()
+            .expect("a missing binary must fail");
+        assert!(err.to_string().contains("no-viper"), "{err}");
+    }
+
+    #[test]
+    fn a_given_viper_bin_is_used_as_is_without_building() {
+        let dir = tempfile::tempdir().unwrap();
+        let bin = dir.path().join("viper");
+        std::fs::write(&bin, b"").unwrap();
+        let data = dir.path().join("data");
+        let args = parse(&[
+            "--viper-bin",
+            bin.to_str().unwrap(),
+            "--data-root",
+            data.to_str().unwrap(),
+        ]);
+        let setup = TableSetup::new(&args).unwrap();
+        assert_eq!(setup.viper, bin.canonicalize().unwrap());
+        assert_eq!(setup.data_root, data);
+    }
 }
