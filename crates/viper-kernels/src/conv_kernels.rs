@@ -9,8 +9,11 @@ use crate::winograd;
 use candle_core::WithDType;
 use rayon::prelude::*;
 
-/// Target number of elements of one im2col tile (1 MiB of f32: about L2 size on Zen 4).
-const TILE_ELEMS: usize = 1 << 19;
+/// Target number of elements of one im2col tile: as many f32 as fill one core's L2 (512 Ki on
+/// a 2 MiB L2, 128 Ki on a 512 KiB one).
+fn tile_elems() -> usize {
+    crate::cache::l2_bytes() / std::mem::size_of::<f32>()
+}
 /// Lower bound on the pixels in a tile, so the GEMM's `n` stays large enough to be efficient.
 const MIN_TILE_PIXELS: usize = 1024;
 
@@ -96,7 +99,7 @@ impl ConvGeom {
     }
     /// Output-row tiles `(r0, r1)`.
     fn tiles(&self) -> Vec<(usize, usize)> {
-        let want = (TILE_ELEMS / self.k().max(1)).max(MIN_TILE_PIXELS);
+        let want = (tile_elems() / self.k().max(1)).max(MIN_TILE_PIXELS);
         let rows = want.div_ceil(self.wo.max(1)).clamp(1, self.ho.max(1));
         (0..self.ho)
             .step_by(rows)

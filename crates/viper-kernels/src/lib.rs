@@ -21,6 +21,7 @@
 #![warn(missing_docs)]
 
 mod bias;
+mod cache;
 mod conv;
 mod conv_kernels;
 mod pool;
