@@ -264,21 +264,11 @@ pub fn run_table(
 mod tests {
     use super::*;
 
-    fn parse(extra: &[&str]) -> TableArgs {
-        use clap::Parser;
-        #[derive(Parser)]
-        struct Cli {
-            #[command(flatten)]
-            args: TableArgs,
-        }
-        Cli::parse_from(std::iter::once("xtask").chain(extra.iter().copied())).args
-    }
-
     #[test]
     fn a_missing_viper_bin_is_an_error_naming_it() {
         let dir = tempfile::tempdir().unwrap();
         let missing = dir.path().join("no-viper");
-        let args = parse(&["--viper-bin", missing.to_str().unwrap()]);
+        let args = crate::parse_task_args::<TableArgs>(&["--viper-bin", missing.to_str().unwrap()]);
         let err = TableSetup::new(&args)
             .err()
             .expect("a missing binary must fail");
@@ -291,7 +281,7 @@ mod tests {
         let bin = dir.path().join("viper");
         std::fs::write(&bin, b"").unwrap();
         let data = dir.path().join("data");
-        let args = parse(&[
+        let args = crate::parse_task_args::<TableArgs>(&[
             "--viper-bin",
             bin.to_str().unwrap(),
             "--data-root",

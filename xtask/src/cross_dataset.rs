@@ -444,16 +444,7 @@ mod tests {
 
     #[test]
     fn the_note_names_the_missing_weights_only() {
-        let parse = |extra: &[&str]| {
-            use clap::Parser;
-            #[derive(Parser)]
-            struct Cli {
-                #[command(flatten)]
-                args: CrossArgs,
-            }
-            let argv = std::iter::once("xtask").chain(extra.iter().copied());
-            Cli::parse_from(argv).args
-        };
+        let parse = crate::parse_task_args::<CrossArgs>;
         let none = dinov2_note(&parse(&[])).unwrap();
         assert!(none.contains("--dinov2 DINOV2.safetensors") && none.contains("--anyloc-urban"));
         assert!(none.contains("docs/weights.md"));

@@ -55,3 +55,15 @@ fn main() -> anyhow::Result<()> {
         Task::BenchTrain(args) => bench_train::run(args),
     }
 }
+
+/// Parses `flags` as a task's arguments `A`, for the tests of argument handling.
+#[cfg(test)]
+fn parse_task_args<A: clap::Args>(flags: &[&str]) -> A {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Cli<A: clap::Args> {
+        #[command(flatten)]
+        args: A,
+    }
+    Cli::<A>::parse_from(std::iter::once("xtask").chain(flags.iter().copied())).args
+}
