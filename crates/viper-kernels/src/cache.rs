@@ -22,11 +22,10 @@ fn l2_from_sysfs(dir: &Path) -> Option<usize> {
     (0..16).find_map(|i| {
         let index = dir.join(format!("index{i}"));
         let read = |name: &str| std::fs::read_to_string(index.join(name)).ok();
-        let level = read("level")?;
-        let kind = read("type")?;
-        (level.trim() == "2" && kind.trim() != "Instruction")
-            .then(|| parse_size(&read("size")?))
-            .flatten()
+        if read("level")?.trim() != "2" || read("type")?.trim() == "Instruction" {
+            return None;
+        }
+        parse_size(&read("size")?)
     })
 }
 
