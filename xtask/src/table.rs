@@ -1,6 +1,10 @@
 //! Paper-style result tables: rows of methods, for each dataset the columns AP, BWT, FWT.
 //! Rendered as markdown (best bold), LaTeX (best bold, second underlined), CSV and JSON.
 //! Larger is better for every column (BWT is usually negative: closer to 0 is better).
+//! A mark is earned, not given: per group and column the best is bold only where it beats the
+//! runner-up by more than their pooled std, the second underlined only where it beats the third
+//! likewise. One seed has no std, so it is never marked; nor is a tie at display precision or
+//! a cell with nothing to beat.
 
 use serde::Serialize;
 
@@ -31,7 +35,26 @@ impl Stat {
         Some(Self { mean, std, n })
     }
 
-    fn text(&self) -> String {
+    /// Pooled std of two cells, √((s₁² + s₂²) / 2); `None` when either has one seed (no std).
+    pub fn pooled_std(&self, other: &Stat) -> Option<f64> {
+        (self.n > 1 && other.n > 1).then(|| ((self.std.powi(2) + other.std.powi(2)) / 2.0).sqrt())
+    }
+
+    /// The mean as printed (three decimals), for ties at display precision.
+    pub fn shown(&self) -> i64 {
+        (self.mean * 1000.0).round() as i64
+    }
+
+    /// Larger than `other` as printed and by more than their pooled std.
+    pub fn clearly_beats(&self, other: &Stat) -> bool {
+        self.shown() > other.shown()
+            && self
+                .pooled_std(other)
+                .is_some_and(|p| self.mean - other.mean > p)
+    }
+
+    /// `mean ± std`, or the mean alone for one seed.
+    pub fn text(&self) -> String {
         if self.n > 1 {
             format!("{:.3} ± {:.3}", self.mean, self.std)
         } else {
@@ -51,7 +74,7 @@ impl Stat {
 /// One table row.
 #[derive(Debug, Clone, Serialize)]
 pub struct Row {
-    /// Block the row belongs to (the aggregator in Table I); ranks are computed per block.
+    /// Block the row belongs to (the aggregator in Table I); marks are decided per block.
     pub group: String,
     /// Method label.
     pub label: String,
@@ -74,38 +97,66 @@ pub struct Table {
     pub rows: Vec<Row>,
 }
 
-/// Rank of a cell within its group and column: 0 = best, 1 = second, larger otherwise.
-fn ranks(table: &Table) -> Vec<Vec<Option<usize>>> {
-    let columns = table.datasets.len() * table.metrics.len();
-    // Three-decimal display: ties in what is printed share a rank.
-    let shown = |s: Stat| (s.mean * 1000.0).round() as i64;
-    table
-        .rows
-        .iter()
-        .map(|row| {
-            (0..columns)
-                .map(|c| {
-                    let mine = row.cells.get(c).copied().flatten()?;
-                    let better = table
-                        .rows
-                        .iter()
-                        .filter(|r| r.group == row.group)
-                        .filter_map(|r| r.cells.get(c).copied().flatten())
-                        .map(shown)
-                        .filter(|&v| v > shown(mine))
-                        .collect::<std::collections::BTreeSet<_>>()
-                        .len();
-                    Some(better)
-                })
-                .collect()
-        })
+/// How a cell is marked.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Mark {
+    Best,
+    Second,
+}
+
+/// The mark of row `r`'s cell in column `c`. Its group's cells of the column by mean: the first
+/// is `Best` where it clearly beats the second, the second `Second` where it is below the first
+/// as printed and clearly beats the third.
+fn mark(table: &Table, r: usize, c: usize) -> Option<Mark> {
+    let group = &table.rows[r].group;
+    let mut ranked: Vec<(usize, Stat)> = (table.rows.iter().enumerate())
+        .filter(|(_, row)| &row.group == group)
+        .filter_map(|(i, row)| Some((i, row.cells.get(c).copied().flatten()?)))
+        .collect();
+    ranked.sort_by(|a, b| b.1.mean.total_cmp(&a.1.mean));
+    let clear = |i: usize| match (ranked.get(i), ranked.get(i + 1)) {
+        (Some(a), Some(b)) => a.1.clearly_beats(&b.1),
+        _ => false,
+    };
+    match ranked.iter().position(|(i, _)| *i == r)? {
+        0 if clear(0) => Some(Mark::Best),
+        1 if clear(1) && ranked[0].1.shown() > ranked[1].1.shown() => Some(Mark::Second),
+        _ => None,
+    }
+}
+
+/// The mark of every cell, row-major.
+fn marks(table: &Table) -> Vec<Vec<Option<Mark>>> {
+    (table.rows.iter().enumerate())
+        .map(|(r, row)| (0..row.cells.len()).map(|c| mark(table, r, c)).collect())
         .collect()
 }
 
 impl Table {
-    /// GitHub markdown; the best value of each column (per group) in bold.
+    /// The rule for bold, with the seed count (`None` for a table without values).
+    pub fn bold_note(&self) -> Option<String> {
+        let seeds = (self.rows.iter())
+            .flat_map(|r| r.cells.iter().flatten())
+            .map(|c| c.n);
+        let (lo, hi) = seeds.fold(None, |acc: Option<(usize, usize)>, n| {
+            Some(acc.map_or((n, n), |(lo, hi)| (lo.min(n), hi.max(n))))
+        })?;
+        let rule = "best in its column and group by more than the pooled std of it and the \
+                    runner-up, √((s₁² + s₂²)/2)";
+        Some(match (lo, hi) {
+            (_, 1) => {
+                format!("Bold: none, one seed per cell gives no std (bold marks the {rule}).")
+            }
+            (1, _) => format!("Bold: {rule} (1–{hi} seeds; a one-seed cell is never bold)."),
+            _ if lo == hi => format!("Bold: {rule} ({hi} seeds)."),
+            _ => format!("Bold: {rule} ({lo}–{hi} seeds)."),
+        })
+    }
+
+    /// GitHub markdown; the best value of each column (per group) in bold where it is clear of
+    /// the runner-up, and a footnote saying so.
     pub fn markdown(&self) -> String {
-        let ranks = ranks(self);
+        let marks = marks(self);
         let mut s = format!("**{}**\n\n| {} | Method |", self.title, self.group_header);
         for d in &self.datasets {
             for m in &self.metrics {
@@ -117,23 +168,28 @@ impl Table {
             s += "---:|";
         }
         s.push('\n');
-        for (row, rank) in self.rows.iter().zip(&ranks) {
+        for (row, mark) in self.rows.iter().zip(&marks) {
             s += &format!("| {} | {} |", row.group, row.label);
-            for (cell, r) in row.cells.iter().zip(rank) {
+            for (cell, m) in row.cells.iter().zip(mark) {
                 match cell {
                     None => s += " — |",
-                    Some(v) if *r == Some(0) => s += &format!(" **{}** |", v.text()),
+                    Some(v) if *m == Some(Mark::Best) => s += &format!(" **{}** |", v.text()),
                     Some(v) => s += &format!(" {} |", v.text()),
                 }
             }
             s.push('\n');
         }
+        // The blank line ends the table: GitHub would read a line right under it as a row.
+        if let Some(note) = self.bold_note() {
+            s += &format!("\n{note}\n");
+        }
         s
     }
 
-    /// A LaTeX `tabular` (booktabs); best bold, second underlined (per group).
+    /// A LaTeX `tabular` (booktabs); best bold, second underlined (per group), each only where
+    /// clear of the next value; the rule follows as a comment.
     pub fn latex(&self) -> String {
-        let ranks = ranks(self);
+        let marks = marks(self);
         let ncols = self.datasets.len() * self.metrics.len();
         let mut s = format!(
             "% {}\n\\begin{{tabular}}{{ll{}}}\n\\toprule\n",
@@ -156,7 +212,7 @@ impl Table {
         }
         s += " \\\\\n\\midrule\n";
         let mut previous_group: Option<&str> = None;
-        for (row, rank) in self.rows.iter().zip(&ranks) {
+        for (row, mark) in self.rows.iter().zip(&marks) {
             if previous_group.is_some_and(|g| g != row.group) {
                 s += "\\midrule\n";
             }
@@ -166,17 +222,23 @@ impl Table {
                 latex_escape(&row.group),
                 latex_escape(&row.label)
             );
-            for (cell, r) in row.cells.iter().zip(rank) {
-                s += &match (cell, r) {
+            for (cell, m) in row.cells.iter().zip(mark) {
+                s += &match (cell, m) {
                     (None, _) => " & --".to_string(),
-                    (Some(v), Some(0)) => format!(" & \\textbf{{{}}}", v.latex()),
-                    (Some(v), Some(1)) => format!(" & \\underline{{{}}}", v.latex()),
+                    (Some(v), Some(Mark::Best)) => format!(" & \\textbf{{{}}}", v.latex()),
+                    (Some(v), Some(Mark::Second)) => format!(" & \\underline{{{}}}", v.latex()),
                     (Some(v), _) => format!(" & {}", v.latex()),
                 };
             }
             s += " \\\\\n";
         }
         s += "\\bottomrule\n\\end{tabular}\n";
+        if let Some(note) = self.bold_note() {
+            s += &format!(
+                "% {note} Underline: second, below the best as printed and above the third by \
+                 more than their pooled std.\n"
+            );
+        }
         s
     }
 
@@ -218,10 +280,24 @@ fn latex_escape(text: &str) -> String {
 mod tests {
     use super::*;
 
+    /// Three seeds with mean `m` and sample std `sd` (m − sd, m, m + sd).
+    fn seeds(m: f64, sd: f64) -> Option<Stat> {
+        Stat::of(&[m - sd, m, m + sd])
+    }
+
     fn one(v: f64) -> Option<Stat> {
         Stat::of(&[v])
     }
 
+    fn row(group: &str, label: &str, cells: Vec<Option<Stat>>) -> Row {
+        Row {
+            group: group.into(),
+            label: label.into(),
+            cells,
+        }
+    }
+
+    /// Three seeds per cell; GeM AP: VIPeR 0.7 clear of AirLoop 0.6, clear of Finetune 0.5.
     fn sample() -> Table {
         Table {
             title: "Table I".into(),
@@ -229,26 +305,14 @@ mod tests {
             datasets: vec!["Nordland".into()],
             metrics: vec!["AP".into(), "BWT".into()],
             rows: vec![
-                Row {
-                    group: "GeM".into(),
-                    label: "Finetune".into(),
-                    cells: vec![one(0.5), one(-0.2)],
-                },
-                Row {
-                    group: "GeM".into(),
-                    label: "VIPeR".into(),
-                    cells: vec![one(0.7), one(-0.05)],
-                },
-                Row {
-                    group: "GeM".into(),
-                    label: "AirLoop".into(),
-                    cells: vec![one(0.6), None],
-                },
-                Row {
-                    group: "NetVLAD".into(),
-                    label: "Finetune".into(),
-                    cells: vec![one(0.4), one(-0.3)],
-                },
+                row("GeM", "Finetune", vec![seeds(0.5, 0.01), seeds(-0.2, 0.01)]),
+                row("GeM", "VIPeR", vec![seeds(0.7, 0.01), seeds(-0.05, 0.01)]),
+                row("GeM", "AirLoop", vec![seeds(0.6, 0.01), None]),
+                row(
+                    "NetVLAD",
+                    "Finetune",
+                    vec![seeds(0.4, 0.01), seeds(-0.3, 0.01)],
+                ),
             ],
         }
     }
@@ -264,52 +328,134 @@ mod tests {
     }
 
     #[test]
-    fn markdown_bolds_the_best_per_group_and_column() {
-        let md = sample().markdown();
-        assert!(
-            md.contains("| GeM | VIPeR | **0.700** | **-0.050** |"),
-            "{md}"
-        );
-        assert!(md.contains("| GeM | AirLoop | 0.600 | — |"), "{md}");
-        // NetVLAD is its own block: its only row is the best there.
-        assert!(
-            md.contains("| NetVLAD | Finetune | **0.400** | **-0.300** |"),
-            "{md}"
-        );
-        assert!(md.contains("| GeM | Finetune | 0.500 | -0.200 |"), "{md}");
+    fn pooled_std_is_the_root_mean_square_and_needs_two_seeds_each() {
+        let a = seeds(0.5, 0.3).unwrap();
+        let b = seeds(0.5, 0.4).unwrap();
+        // √((0.09 + 0.16) / 2) = √0.125
+        assert!((a.pooled_std(&b).unwrap() - 0.125f64.sqrt()).abs() < 1e-12);
+        assert_eq!(a.pooled_std(&one(0.5).unwrap()), None);
     }
 
     #[test]
-    fn latex_bolds_best_and_underlines_second() {
+    fn markdown_bolds_a_best_clear_of_the_runner_up() {
+        let md = sample().markdown();
+        // BWT: −0.05 vs −0.2, pooled std 0.01.
+        assert!(
+            md.contains("| GeM | VIPeR | **0.700 ± 0.010** | **-0.050 ± 0.010** |"),
+            "{md}"
+        );
+        assert!(md.contains("| GeM | AirLoop | 0.600 ± 0.010 | — |"), "{md}");
+        assert!(
+            md.contains("| GeM | Finetune | 0.500 ± 0.010 | -0.200 ± 0.010 |"),
+            "{md}"
+        );
+        // NetVLAD's only row has no runner-up to beat.
+        assert!(
+            md.contains("| NetVLAD | Finetune | 0.400 ± 0.010 | -0.300 ± 0.010 |"),
+            "{md}"
+        );
+    }
+
+    #[test]
+    fn a_best_within_the_pooled_std_is_not_bold() {
+        let mut t = sample();
+        // 0.7 vs 0.6 with std 0.08 and 0.12: pooled √((0.0064 + 0.0144) / 2) ≈ 0.102 > 0.1.
+        t.rows[1].cells[0] = seeds(0.7, 0.08);
+        t.rows[2].cells[0] = seeds(0.6, 0.12);
+        let md = t.markdown();
+        assert!(md.contains("| GeM | VIPeR | 0.700 ± 0.080 |"), "{md}");
+        assert!(!md.contains("**0.6"), "{md}");
+        // …while just under that spread it is.
+        t.rows[2].cells[0] = seeds(0.6, 0.11);
+        assert!(t.markdown().contains("| GeM | VIPeR | **0.700 ± 0.080** |"));
+    }
+
+    #[test]
+    fn one_seed_is_never_bold_and_the_footnote_says_why() {
+        let mut t = sample();
+        for r in &mut t.rows {
+            for c in r.cells.iter_mut().flatten() {
+                *c = Stat::of(&[c.mean]).unwrap();
+            }
+        }
+        let md = t.markdown();
+        assert!(!md.contains("**0."), "{md}");
+        assert!(md.contains("| GeM | VIPeR | 0.700 | -0.050 |"), "{md}");
+        assert!(
+            md.ends_with("\n\nBold: none, one seed per cell gives no std (bold marks the best in its column and group by more than the pooled std of it and the runner-up, √((s₁² + s₂²)/2)).\n"),
+            "{md}"
+        );
+        let tex = t.latex();
+        assert!(
+            !tex.contains("\\textbf") && !tex.contains("\\underline"),
+            "{tex}"
+        );
+    }
+
+    #[test]
+    fn the_footnote_names_the_rule_and_the_seed_count() {
+        let mut t = sample();
+        let md = t.markdown();
+        assert!(
+            md.ends_with("|\n\nBold: best in its column and group by more than the pooled std of it and the runner-up, √((s₁² + s₂²)/2) (3 seeds).\n"),
+            "{md}"
+        );
+        t.rows[3].cells[0] = one(0.4);
+        assert!(t
+            .markdown()
+            .contains("(1–3 seeds; a one-seed cell is never bold)."));
+        t.rows.clear();
+        assert!(t.bold_note().is_none());
+    }
+
+    #[test]
+    fn latex_underlines_a_second_clear_of_the_third() {
         let tex = sample().latex();
         assert!(
-            tex.contains("GeM & VIPeR & \\textbf{0.700} & \\textbf{-0.050} \\\\"),
+            tex.contains(
+                "GeM & VIPeR & \\textbf{0.700 $\\pm$ 0.010} & \\textbf{-0.050 $\\pm$ 0.010} \\\\"
+            ),
+            "{tex}"
+        );
+        // AP: AirLoop 0.6 is 0.1 above Finetune; BWT: Finetune is second with no third.
+        assert!(
+            tex.contains("GeM & AirLoop & \\underline{0.600 $\\pm$ 0.010} & -- \\\\"),
             "{tex}"
         );
         assert!(
-            tex.contains("GeM & AirLoop & \\underline{0.600} & -- \\\\"),
-            "{tex}"
-        );
-        // Finetune is second on BWT among the two GeM rows that have it.
-        assert!(
-            tex.contains("GeM & Finetune & 0.500 & \\underline{-0.200} \\\\"),
+            tex.contains("GeM & Finetune & 0.500 $\\pm$ 0.010 & -0.200 $\\pm$ 0.010 \\\\"),
             "{tex}"
         );
         assert_eq!(tex.matches("\\midrule").count(), 2);
+        assert!(tex.contains("\n% Bold: best in its column"), "{tex}");
     }
 
     #[test]
-    fn ties_at_display_precision_share_the_rank() {
+    fn latex_does_not_underline_a_second_within_noise_of_the_third() {
         let mut t = sample();
-        t.rows[0].cells[0] = one(0.7001);
+        t.rows[2].cells[0] = seeds(0.6, 0.2);
+        let tex = t.latex();
+        assert!(!tex.contains("\\underline"), "{tex}");
+        // The best is judged against the runner-up only: 0.7 vs 0.6 (pooled ≈ 0.14) is noise too.
+        assert!(!tex.contains("\\textbf{0.700"), "{tex}");
+    }
+
+    #[test]
+    fn ties_at_display_precision_are_not_bold() {
+        let mut t = sample();
+        t.rows[0].cells[0] = seeds(0.7001, 0.01);
         let md = t.markdown();
-        assert!(md.contains("| GeM | Finetune | **0.700** |"), "{md}");
-        assert!(md.contains("| GeM | VIPeR | **0.700** |"), "{md}");
+        assert!(md.contains("| GeM | Finetune | 0.700 ± 0.010 |"), "{md}");
+        assert!(md.contains("| GeM | VIPeR | 0.700 ± 0.010 |"), "{md}");
+        // Tied for first is not second: nothing is underlined either.
+        assert!(!t.latex().contains("\\underline{0.700"));
     }
 
     #[test]
     fn csv_has_one_line_per_cell_with_empty_missing_values() {
-        let csv = sample().csv();
+        let mut t = sample();
+        t.rows[1].cells[0] = one(0.7);
+        let csv = t.csv();
         assert_eq!(csv.lines().count(), 1 + 4 * 2);
         assert!(csv.contains("GeM,VIPeR,Nordland,AP,0.700000,0.000000,1\n"));
         assert!(csv.contains("GeM,AirLoop,Nordland,BWT,,,0\n"));
@@ -319,8 +465,9 @@ mod tests {
     fn seeds_show_mean_and_std() {
         let mut t = sample();
         t.rows[1].cells[0] = Stat::of(&[0.6, 0.8]);
-        // mean 0.7, std = sqrt((0.01 + 0.01) / 1) = 0.1414
-        assert!(t.markdown().contains("**0.700 ± 0.141**"));
-        assert!(t.latex().contains("\\textbf{0.700 $\\pm$ 0.141}"));
+        // mean 0.7, std = sqrt((0.01 + 0.01) / 1) = 0.1414; 0.1 above AirLoop, within their
+        // pooled std √((0.02 + 0.0001) / 2) ≈ 0.1002: not bold.
+        assert!(t.markdown().contains("| 0.700 ± 0.141 |"));
+        assert!(t.latex().contains(" & 0.700 $\\pm$ 0.141 &"));
     }
 }
