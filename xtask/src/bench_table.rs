@@ -1,5 +1,6 @@
 //! `cargo xtask bench-table` (Table I) and `cargo xtask ablation` (Table III): run the cells,
-//! then print the table as markdown and write markdown, LaTeX, CSV and JSON under `target/viper/`.
+//! then print the table as markdown and write markdown, LaTeX, CSV and JSON under `target/viper/`,
+//! each followed by the paper's claims about the table checked against it (`crate::claims`).
 
 use std::path::PathBuf;
 
@@ -8,6 +9,7 @@ use clap::Args;
 use viper_runner::run::RunResult;
 
 use crate::cells::{self, Cell, Runner};
+use crate::claims::{self, Check};
 use crate::table::{Row, Stat, Table};
 
 /// Options shared by the table tasks.
@@ -171,11 +173,28 @@ pub fn build_table(
 
 /// Writes `<stem>.md`, `.tex`, `.csv`, `.json` under `target/viper/` (atomically).
 pub fn write_outputs(table: &Table, stem: &str) -> anyhow::Result<()> {
+    write_report(table, &[], stem)
+}
+
+/// The JSON of a table: its own fields, then `claims` where there are any.
+#[derive(serde::Serialize)]
+struct Report<'a> {
+    #[serde(flatten)]
+    table: &'a Table,
+    #[serde(skip_serializing_if = "<[Check]>::is_empty")]
+    claims: &'a [Check],
+}
+
+/// [`write_outputs`] with `checks` after the markdown table and as the JSON's `claims` array.
+pub fn write_report(table: &Table, checks: &[Check], stem: &str) -> anyhow::Result<()> {
     let dir = cells::output_dir();
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let json = serde_json::to_string_pretty(table)? + "\n";
+    let json = serde_json::to_string_pretty(&Report {
+        table,
+        claims: checks,
+    })? + "\n";
     for (ext, text) in [
-        ("md", table.markdown()),
+        ("md", markdown_report(table, checks)),
         ("tex", table.latex()),
         ("csv", table.csv()),
         ("json", json),
@@ -187,11 +206,21 @@ pub fn write_outputs(table: &Table, stem: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs (or collects) the cells of `rows` × datasets × seeds and renders the table.
+/// The markdown table, then the claims checked against it.
+fn markdown_report(table: &Table, checks: &[Check]) -> String {
+    match claims::markdown(checks) {
+        c if c.is_empty() => table.markdown(),
+        c => format!("{}\n{c}", table.markdown()),
+    }
+}
+
+/// Runs (or collects) the cells of `rows` × datasets × seeds and renders the table with the
+/// checks `claims` makes of it ([`claims::table1`], [`claims::table3`]).
 pub fn run_table(
     args: &TableArgs,
     title: &str,
     rows: &[(&str, &str, &str, &str)],
+    claims: fn(&Table) -> Vec<Check>,
     stem: &str,
 ) -> anyhow::Result<Table> {
     if args.seeds == 0 {
@@ -255,8 +284,9 @@ pub fn run_table(
             .collect()
     };
     let table = build_table(title, rows, &args.datasets, &lookup);
-    println!("{}", table.markdown());
-    write_outputs(&table, stem)?;
+    let checks = claims(&table);
+    println!("{}", markdown_report(&table, &checks));
+    write_report(&table, &checks, stem)?;
     Ok(table)
 }
 
@@ -290,5 +320,46 @@ mod tests {
         let setup = TableSetup::new(&args).unwrap();
         assert_eq!(setup.viper, bin.canonicalize().unwrap());
         assert_eq!(setup.data_root, data);
+    }
+
+    #[test]
+    fn the_json_keeps_the_table_fields_and_adds_the_claims() {
+        let mut table = build_table("T", TABLE1, &["robotcar".into()], &|_, _| Vec::new());
+        // GeM Finetune's RobotCar BWT, one seed.
+        table.rows[0].cells[1] = Stat::of(&[-0.05]);
+        let checks = claims::table1(&table);
+        let json = serde_json::to_string(&Report {
+            table: &table,
+            claims: &checks,
+        })
+        .unwrap();
+        let at = |key: &str| json.find(&format!("\"{key}\":")).unwrap();
+        let keys = [
+            "title",
+            "group_header",
+            "datasets",
+            "metrics",
+            "rows",
+            "claims",
+        ];
+        assert!(keys.windows(2).all(|k| at(k[0]) < at(k[1])), "{json}");
+        let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+        assert_eq!(v["rows"][0]["cells"][1]["n"], 1);
+        let forgets = (v["claims"].as_array().unwrap().iter())
+            .find(|c| c["claim"] == "Finetune forgets: BWT < 0 (GeM)")
+            .unwrap();
+        assert_eq!(forgets["verdict"], "holds");
+        assert_eq!(forgets["one_seed"], true);
+        // Without checks (Table II) the JSON is the table's alone.
+        let plain = serde_json::to_string(&Report {
+            table: &table,
+            claims: &[],
+        })
+        .unwrap();
+        assert_eq!(plain, serde_json::to_string(&table).unwrap());
+        let md = markdown_report(&table, &checks);
+        assert!(md.starts_with(&table.markdown()), "{md}");
+        assert!(md.contains("\n**The paper's claims, checked**\n"), "{md}");
+        assert_eq!(markdown_report(&table, &[]), table.markdown());
     }
 }

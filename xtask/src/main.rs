@@ -7,6 +7,7 @@ mod bench_step;
 mod bench_table;
 mod bench_train;
 mod cells;
+mod claims;
 mod cross_dataset;
 mod figures;
 mod table;
@@ -40,6 +41,7 @@ fn main() -> anyhow::Result<()> {
             &args,
             "Table I: R@100P continual metrics",
             bench_table::TABLE1,
+            claims::table1,
             "table1",
         )
         .map(|_| ()),
@@ -47,6 +49,7 @@ fn main() -> anyhow::Result<()> {
             &args,
             "Table III: ablation of VIPeR (GeM)",
             bench_table::TABLE3,
+            claims::table3,
             "table3",
         )
         .map(|_| ()),
