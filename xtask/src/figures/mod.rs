@@ -9,6 +9,10 @@
 //!   training stage, one line per mining strategy (the Table III ablation runs and VIPeR).
 //! * `fig3-<dataset>.png` (+ `.json`): Fig. 3, top-1 retrieval of VIPeR, AirLoop and InCloud
 //!   (GeM) on the first environment after the last, from each run's final checkpoint.
+//! * `curves-<dataset>-<run>.png`: a run's training curves from its `steps.jsonl` (runs from
+//!   before the per-step log have none and are skipped): the weighted loss terms over the
+//!   global step (TensorBoard's smoothing), the adaptive miner's ranks and the memory sizes,
+//!   with the environment boundaries.
 //!
 //! Fig. 3 and Fig. 4 use, per method, the most recently finished run (GeM, seed 0) of the
 //! dataset's directory.
@@ -17,6 +21,7 @@ mod canvas;
 mod curves;
 mod heatmap;
 mod retrieval;
+mod training;
 
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
@@ -139,6 +144,18 @@ fn draw_matrix(out: &Path, run: &Run) -> anyhow::Result<()> {
     canvas::write_png(&path, map.size(), |root| map.draw(root))
 }
 
+/// A run's training curves; `Ok(false)` when it has no `steps.jsonl`.
+fn draw_curves(out: &Path, run: &Run) -> anyhow::Result<bool> {
+    let r = &run.result;
+    let name = file_name(&run.dir);
+    let title = format!(
+        "Training · {} · {} ({}, seed {}) · {name}",
+        run.dataset, r.spec.method.name, r.spec.aggregator, r.spec.seed
+    );
+    let png = out.join(format!("curves-{}-{name}.png", run.dataset));
+    training::draw(&png, &run.dir.join("steps.jsonl"), &title)
+}
+
 /// Fig. 4 of one dataset; `false` when fewer than two strategies have runs.
 fn draw_fig4(out: &Path, runs: &[Run], dataset: &str) -> anyhow::Result<bool> {
     let mut series = Vec::new();
@@ -224,14 +241,24 @@ pub fn run(args: FigureArgs) -> anyhow::Result<()> {
     let out = cells::output_dir().join("figures").join(&args.profile);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let mut written = 0;
+    let mut failed = Vec::new();
     for run in &runs {
         draw_matrix(&out, run)?;
         written += 1;
+        // A malformed steps.jsonl fails this figure only, like Fig. 3 below.
+        match draw_curves(&out, run) {
+            Ok(true) => written += 1,
+            Ok(false) => {}
+            Err(e) => failed.push(format!(
+                "curves-{}-{}: {e:#}",
+                run.dataset,
+                file_name(&run.dir)
+            )),
+        }
     }
     let datasets: std::collections::BTreeSet<&str> =
         runs.iter().map(|r| r.dataset.as_str()).collect();
     let mut skipped = Vec::new();
-    let mut failed = Vec::new();
     for dataset in datasets {
         if draw_fig4(&out, &runs, dataset)? {
             written += 1;
