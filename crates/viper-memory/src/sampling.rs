@@ -19,6 +19,10 @@ pub struct TupleSpec {
     pub negatives: usize,
     /// Tries before giving up (10, as AirLoop).
     pub max_tries: usize,
+    /// A try is valid only when every anchor has at least `positives` distinct positive and
+    /// `negatives` distinct negative candidate slots, as the official sampler requires (true);
+    /// `false`: one of each suffices.
+    pub require_distinct_candidates: bool,
 }
 
 impl Default for TupleSpec {
@@ -28,6 +32,7 @@ impl Default for TupleSpec {
             positives: 1,
             negatives: 1,
             max_tries: 10,
+            require_distinct_candidates: true,
         }
     }
 }
@@ -122,7 +127,8 @@ impl<'a, T> TupleBatch<'a, T> {
 /// Draws tuples from `store`: anchors uniform over occupied slots (with replacement); per
 /// anchor, cuts from `cuts` on its relevance row, then `m` positives and `n` negatives
 /// uniform (with replacement) over the slots passing the cuts. A try fails if any anchor
-/// has non-finite cuts or no positive or no negative; all anchors are then redrawn.
+/// has non-finite cuts or too few candidates (fewer than `m` positive or `n` negative slots
+/// with [`TupleSpec::require_distinct_candidates`], else none); all anchors are then redrawn.
 pub fn sample_tuples<'a, T>(
     store: &'a SlotStore<T>,
     spec: &TupleSpec,
@@ -137,7 +143,12 @@ pub fn sample_tuples<'a, T>(
         let anchors: Vec<usize> = (0..spec.anchors)
             .map(|_| occupied[rng.random_range(0..occupied.len())])
             .collect();
-        let Some(candidates) = candidates_per_anchor(store, &occupied, &anchors, cuts) else {
+        let need = if spec.require_distinct_candidates {
+            (spec.positives.max(1), spec.negatives.max(1))
+        } else {
+            (1, 1)
+        };
+        let Some(candidates) = candidates_per_anchor(store, &occupied, &anchors, cuts, need) else {
             continue;
         };
         let mut positives = Vec::with_capacity(spec.anchors * spec.positives);
@@ -161,12 +172,14 @@ pub fn sample_tuples<'a, T>(
     })
 }
 
-/// (positive slots, negative slots) per anchor, or `None` if some anchor has none of one kind.
+/// (positive slots, negative slots) per anchor, or `None` if some anchor has fewer than
+/// `need` = (positives, negatives) of them.
 fn candidates_per_anchor<T>(
     store: &SlotStore<T>,
     occupied: &[usize],
     anchors: &[usize],
     cuts: &dyn CutRule,
+    need: (usize, usize),
 ) -> Option<Vec<(Vec<usize>, Vec<usize>)>> {
     anchors
         .iter()
@@ -186,7 +199,8 @@ fn candidates_per_anchor<T>(
             };
             let positives = pick(&|r| r >= c.pos);
             let negatives = pick(&|r| r <= c.neg);
-            (!positives.is_empty() && !negatives.is_empty()).then_some((positives, negatives))
+            (positives.len() >= need.0 && negatives.len() >= need.1)
+                .then_some((positives, negatives))
         })
         .collect()
 }

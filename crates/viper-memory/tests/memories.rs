@@ -369,8 +369,10 @@ fn stream(
         pos: 1.0 / 3.5,
         neg: 1.0 / 5.5,
     };
+    // one candidate of each kind suffices: the tiny memories below rarely hold 5 negatives
     let spec = TupleSpec {
         negatives: 5,
+        require_distinct_candidates: false,
         ..TupleSpec::default()
     };
     let mut drawn = Vec::new();

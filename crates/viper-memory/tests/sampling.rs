@@ -38,6 +38,7 @@ fn sampled_tuples_respect_the_masks() {
         positives: 2,
         negatives: 5,
         max_tries: 10,
+        require_distinct_candidates: true,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut self_positive = 0;
@@ -164,6 +165,46 @@ fn retries_until_every_anchor_is_valid() {
     assert!(
         retried,
         "P(first try valid) = (2/3)² = 4/9, so 50 samples retry at some point"
+    );
+}
+
+#[test]
+fn an_anchor_needs_as_many_distinct_candidates_as_the_tuple_draws() {
+    // positions 0, 1, 2 and 20, 21: from frame 0 the negatives are 20 and 21 (two slots),
+    // from 20 they are 0, 1, 2 (three). With n = 3 negatives, only anchors among 20, 21 are
+    // valid, so the official rule never anchors at 0, 1 or 2; the relaxed rule does.
+    let queue = queue_of([0, 1, 2, 20, 21], 5);
+    let spec = TupleSpec {
+        anchors: 1,
+        positives: 1,
+        negatives: 3,
+        max_tries: 100,
+        require_distinct_candidates: true,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for _ in 0..100 {
+        let batch = queue.sample(&spec, &NORDLAND, &mut rng).unwrap();
+        assert!(batch.item(batch.anchors[0]).1 >= 20);
+        // the three negatives are drawn (with replacement) from the three frames 0, 1, 2
+        assert!(batch.negatives.iter().all(|&n| batch.item(n).1 <= 2));
+    }
+    let relaxed = TupleSpec {
+        require_distinct_candidates: false,
+        ..spec
+    };
+    let low_anchors = (0..100)
+        .filter(|_| {
+            let batch = queue.sample(&relaxed, &NORDLAND, &mut rng).unwrap();
+            batch.item(batch.anchors[0]).1 <= 2
+        })
+        .count();
+    // P(anchor in {0, 1, 2}) = 3/5 per draw: 100 draws give 60 ± 5, never 0
+    assert!(low_anchors > 30, "{low_anchors}");
+    // an anchor with too few candidates everywhere: no valid try at all
+    let tiny = queue_of([0, 1, 20], 3);
+    assert_eq!(
+        tiny.sample(&spec, &NORDLAND, &mut rng).unwrap_err(),
+        SampleError::NoValidTuple { tries: 100 }
     );
 }
 
