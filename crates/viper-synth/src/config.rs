@@ -129,7 +129,9 @@ impl SynthConfig {
                     image_size: [96, 128],
                     easy: 3,
                     hard: 2,
-                    frames: 50,
+                    // 3 train trajectories × 150 = 450 writes in the 1-epoch environment:
+                    // 3× the `cpu` profile's sensory FIFO (PROTOCOL.md, Benchmark regime)
+                    frames: 150,
                 },
             },
         }

@@ -43,6 +43,7 @@
 
 pub mod camera;
 pub mod config;
+pub mod corpus;
 pub mod look;
 pub mod noise;
 pub mod path;
