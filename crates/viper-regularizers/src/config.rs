@@ -9,7 +9,7 @@
 //! [[regularizer]]
 //! kind = "pkd"
 //! weight = 2
-//! scale = "paper"         # or "official" (alias: pkd_scale)
+//! scale = "official"      # or "paper" (alias: pkd_scale)
 //! ```
 //!
 //! Every field has the PROTOCOL default, so `kind` alone is a valid entry. Unknown fields are
@@ -94,7 +94,8 @@ impl Default for MasConfig {
 pub struct PkdConfig {
     /// λ₂ (official config: 2).
     pub weight: f64,
-    /// `paper` (1/√d) or `official` (`official_t`/round(√d)).
+    /// `official` (`official_t`/round(√d), the default: λ₂ = 2 was tuned with it) or `paper`
+    /// (1/√d, the text's; 100× stronger at the same λ₂).
     #[serde(alias = "pkd_scale")]
     pub scale: PkdScale,
     /// `t` of the official scale.
@@ -105,7 +106,7 @@ impl Default for PkdConfig {
     fn default() -> Self {
         Self {
             weight: 2.0,
-            scale: PkdScale::Paper,
+            scale: PkdScale::Official,
             official_t: 0.01,
         }
     }

@@ -27,11 +27,12 @@ use crate::term::{NamedVars, Regularizer, StepContext, TermState};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum PkdScale {
-    /// `1/√d`, the paper (default).
-    #[default]
+    /// `1/√d`, the paper's text.
     Paper,
     /// `t/round(√d)` with `t` = [`Distillation::pkd`]'s `official_t` (0.01): what the official
-    /// code's `H / round(√d) * t` evaluates to (0.01/32 for d = 1024).
+    /// code's `H / round(√d) * t` evaluates to (0.01/32 for d = 1024). The default, because
+    /// the published λ₂ = 2 was tuned with it.
+    #[default]
     Official,
 }
 
