@@ -44,6 +44,7 @@ pub fn run(profile_name: &str, threads: usize, steps: usize, warmup: usize) -> R
                 positives: 1,
                 negatives,
                 margin: 1.0,
+                require_distinct_candidates: true,
             };
             let t = time_steps(&profile, aggregator, batch, shape, steps, warmup)?;
             println!(

@@ -126,6 +126,19 @@ pub struct ModelProfile {
     /// ViT settings (required when `backbone = "dinov2"`).
     #[serde(default)]
     pub vit: Option<VitProfile>,
+    /// Factor on every replay-memory size of a run with this profile (PROTOCOL.md, Benchmark
+    /// regime): a small benchmark keeps the paper's ratio of stream to memory with a smaller
+    /// memory instead of a 70× longer stream. 1 for `paper`.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub memory_scale: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 
 /// Errors of profile loading and validation.
@@ -185,6 +198,12 @@ impl ModelProfile {
     fn validate(&self) -> Result<(), String> {
         if self.input_height == 0 || self.input_width == 0 {
             return Err("input_height and input_width must be positive".into());
+        }
+        if !(self.memory_scale.is_finite() && self.memory_scale > 0.0) {
+            return Err(format!(
+                "memory_scale must be positive, got {}",
+                self.memory_scale
+            ));
         }
         if self.descriptor_dim == 0 || self.mlp_hidden == 0 || self.netvlad_clusters == 0 {
             return Err("descriptor_dim, mlp_hidden and netvlad_clusters must be positive".into());

@@ -32,6 +32,42 @@ pub struct MethodConfig {
     pub regularizers: Vec<RegularizerConfig>,
     /// SGD hyper-parameters.
     pub optimizer: SgdConfig,
+    /// How the loop treats state across environments and the teacher (PROTOCOL.md, Training).
+    #[serde(default)]
+    pub training: LoopOptions,
+}
+
+/// Loop-level options; the defaults follow the official code.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoopOptions {
+    /// Keep the miner's state and the optimizer's momentum across an environment switch.
+    /// Default `false`: the official code trains each environment in a fresh process, so both
+    /// restart (miner at the hardest rank with no previous loss, momentum at zero).
+    pub carry_state_across_environments: bool,
+    /// BatchNorm mode of the teacher's forward pass (distillation terms). Default `eval`, as the
+    /// official code (`teacher.eval()`); `train` runs it in the student's mode, so that
+    /// student = teacher gives exactly zero distillation loss.
+    pub teacher_mode: TeacherMode,
+}
+
+impl Default for LoopOptions {
+    fn default() -> Self {
+        Self {
+            carry_state_across_environments: false,
+            teacher_mode: TeacherMode::Eval,
+        }
+    }
+}
+
+/// BatchNorm mode of the teacher's forward pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TeacherMode {
+    /// Running statistics (the official code).
+    Eval,
+    /// Batch statistics, like the student.
+    Train,
 }
 
 /// Replay memory kinds (PROTOCOL.md, Training).
@@ -62,6 +98,34 @@ pub enum MemoryConfig {
         /// Total number of stored positive pairs K.
         pairs: usize,
     },
+}
+
+impl MemoryConfig {
+    /// Every size multiplied by `scale` (rounded, at least 1; a queue at least 32, the frames a
+    /// step needs): a small benchmark keeps the paper's ratios of memory to stream.
+    pub fn scaled(&self, scale: f64) -> MemoryConfig {
+        let by = |n: usize, min: usize| ((n as f64 * scale).round() as usize).max(min);
+        match *self {
+            MemoryConfig::NaiveQueue { capacity } => MemoryConfig::NaiveQueue {
+                capacity: by(capacity, 32),
+            },
+            MemoryConfig::MultiStage {
+                sensory,
+                working,
+                long_term,
+                omega,
+            } => MemoryConfig::MultiStage {
+                sensory: by(sensory, 1),
+                working: by(working, 1),
+                long_term: by(long_term, 1),
+                omega,
+            },
+            MemoryConfig::Incloud { capacity, pairs } => MemoryConfig::Incloud {
+                capacity: by(capacity, 32),
+                pairs: by(pairs, 1),
+            },
+        }
+    }
 }
 
 /// Miner kinds (PROTOCOL.md, Training; viper-mining).
@@ -99,10 +163,19 @@ pub struct TripletShape {
     /// Triplet margin on cosine similarity.
     #[serde(default = "default_margin")]
     pub margin: f64,
+    /// A draw of anchors is valid only when every anchor has at least `positives` distinct
+    /// positive and `negatives` distinct negative candidates in memory, as the official
+    /// sampler (`sample_frames`) requires. `false`: one of each suffices (the earlier rule).
+    #[serde(default = "default_true")]
+    pub require_distinct_candidates: bool,
 }
 
 fn default_margin() -> f64 {
     1.0
+}
+
+fn default_true() -> bool {
+    true
 }
 
 impl TripletShape {
@@ -127,6 +200,7 @@ pub const BUILTIN_METHODS: &[&str] = &[
     "viper-naive-queue",
     "viper-rkd",
     "viper-akd",
+    "viper-pkd-paper",
 ];
 
 macro_rules! builtin_text {
@@ -152,7 +226,8 @@ builtin_text!(
     "viper-smart",
     "viper-naive-queue",
     "viper-rkd",
-    "viper-akd"
+    "viper-akd",
+    "viper-pkd-paper"
 );
 
 /// A shipped method by name.
@@ -256,6 +331,16 @@ impl MethodConfig {
         }
         self.optimizer.validate()
     }
+
+    /// This method with its memory sizes multiplied by `scale` (see [`MemoryConfig::scaled`]).
+    pub fn with_memory_scale(mut self, scale: f64) -> anyhow::Result<MethodConfig> {
+        if !(scale.is_finite() && scale > 0.0) {
+            bail!("memory scale must be positive, got {scale}");
+        }
+        self.memory = self.memory.scaled(scale);
+        self.validate()?;
+        Ok(self)
+    }
 }
 
 #[cfg(test)]
@@ -328,6 +413,43 @@ mod tests {
         let bad = base.replace("omega = 0.5", "omega = 1.5");
         let err = format!("{:#}", parse(&bad, "v.toml").unwrap_err());
         assert!(err.contains("memory.omega"), "{err}");
+    }
+
+    #[test]
+    fn memory_scale_multiplies_every_size_and_keeps_omega() {
+        let m = builtin("viper").unwrap().with_memory_scale(0.5).unwrap();
+        assert_eq!(
+            m.memory,
+            MemoryConfig::MultiStage {
+                sensory: 250,
+                working: 200,
+                long_term: 50,
+                omega: 0.5
+            }
+        );
+        let q = builtin("finetune")
+            .unwrap()
+            .with_memory_scale(0.01)
+            .unwrap();
+        // 1000 × 0.01 = 10, raised to the 32 frames a step needs
+        assert_eq!(q.memory, MemoryConfig::NaiveQueue { capacity: 32 });
+        let c = builtin("incloud").unwrap().with_memory_scale(0.25).unwrap();
+        assert_eq!(
+            c.memory,
+            MemoryConfig::Incloud {
+                capacity: 250,
+                pairs: 64
+            }
+        );
+        assert!(builtin("viper").unwrap().with_memory_scale(0.0).is_err());
+    }
+
+    #[test]
+    fn loop_defaults_follow_the_official_code() {
+        let m = builtin("viper").unwrap();
+        assert!(!m.training.carry_state_across_environments);
+        assert_eq!(m.training.teacher_mode, TeacherMode::Eval);
+        assert!(m.triplet.require_distinct_candidates);
     }
 
     #[test]

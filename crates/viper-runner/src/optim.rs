@@ -146,6 +146,12 @@ impl Optimizer for SgdMomentum {
 }
 
 impl SgdMomentum {
+    /// Drops every momentum buffer: the next step starts from zero momentum, as a fresh
+    /// optimizer would.
+    pub fn reset_momentum(&mut self) {
+        self.buffers.iter_mut().for_each(|b| *b = None);
+    }
+
     /// The configuration in use.
     pub fn config(&self) -> &SgdConfig {
         &self.config

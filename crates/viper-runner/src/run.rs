@@ -7,6 +7,8 @@
 //!   result.json          written once, at the end (atomically)
 //!   progress.json        evaluation rows and timings so far (atomically, after each environment)
 //!   train.log            one line per event (append-only)
+//!   steps.jsonl          one JSON line per optimizer step (losses, gradient norm, miner, memory)
+//!   memory.jsonl         the memory's composition at every environment end and start
 //!   checkpoint/          the last good checkpoint (replaced atomically as a whole directory)
 //! ```
 
@@ -46,6 +48,18 @@ pub struct RunSpec {
     /// `None`: initialised from the seed. Absent from the JSON when `None`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init: Option<InitWeights>,
+    /// The profile's `memory_scale`, already applied to `method`'s memory sizes (see
+    /// [`RunSpec::apply_memory_scale`]). Absent from the JSON when 1.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub memory_scale: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 
 /// One dataset of a run: its spec (name or path) and its root directory.
@@ -78,6 +92,14 @@ impl InitWeights {
     }
 }
 
+/// SHA-256 (hex) of a string.
+pub fn text_sha256(text: &str) -> String {
+    Sha256::digest(text.as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
 /// SHA-256 (hex) of a file's contents, streamed.
 pub fn file_sha256(path: &Path) -> anyhow::Result<String> {
     let mut file =
@@ -92,6 +114,23 @@ pub fn file_sha256(path: &Path) -> anyhow::Result<String> {
 }
 
 impl RunSpec {
+    /// Multiplies the method's memory sizes by the profile's `memory_scale` and records the
+    /// factor. Call once, on a spec whose method is as written in its config file.
+    pub fn apply_memory_scale(&mut self) -> anyhow::Result<()> {
+        let profile =
+            viper_models::ModelProfile::load(&self.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+        anyhow::ensure!(
+            self.memory_scale == 1.0,
+            "the memory scale of this spec was already applied"
+        );
+        self.method = self
+            .method
+            .clone()
+            .with_memory_scale(profile.memory_scale)?;
+        self.memory_scale = profile.memory_scale;
+        Ok(())
+    }
+
     /// SHA-256 (hex) of the canonical JSON of the spec (keys sorted, no whitespace). The dataset
     /// spec and model profile enter by their resolved contents (a spec file edited → new hash;
     /// the same spec by name or by path → same hash); the root and checkpoint interval are left
@@ -171,6 +210,11 @@ pub struct RunResult {
     pub metrics: viper_metrics::ContinualMetrics,
     /// Per-environment training statistics.
     pub timings: Vec<EnvTiming>,
+    /// Mean cosine between distinct test frames, per evaluation (row 0: before training, then
+    /// after each environment) and environment: a collapse diagnostic (near 1: every image gets
+    /// the same descriptor).
+    #[serde(default)]
+    pub mean_cosine: Vec<Vec<f64>>,
     /// Total wall time of the run in seconds (resumed runs: summed over sessions).
     pub wall_s: f64,
     /// Peak resident memory (VmHWM) in bytes of the last session, when the OS reports it.
@@ -244,6 +288,14 @@ impl RunDir {
     pub fn checkpoint(&self) -> PathBuf {
         self.root.join("checkpoint")
     }
+    /// `steps.jsonl`: one line per optimizer step.
+    pub fn steps(&self) -> PathBuf {
+        self.root.join("steps.jsonl")
+    }
+    /// `memory.jsonl`: the memory's composition at every environment boundary.
+    pub fn memory(&self) -> PathBuf {
+        self.root.join("memory.jsonl")
+    }
 
     /// Reads `spec.json`.
     pub fn read_spec(&self) -> anyhow::Result<RunSpec> {
@@ -306,6 +358,7 @@ mod tests {
             checkpoint_every: 0,
             more_datasets: Vec::new(),
             init: None,
+            memory_scale: 1.0,
         }
     }
 

@@ -20,6 +20,7 @@ pub fn tiny_vgg(channels: [usize; 5], d: usize, hidden: usize, k: usize) -> Mode
         netvlad_clusters: k,
         netvlad_normalize_input: false,
         vit: None,
+        memory_scale: 1.0,
     }
 }
 
@@ -49,6 +50,7 @@ pub fn tiny_vit(facet: Facet, ffn: FfnKind) -> ModelProfile {
             trainable: true,
             imagenet_normalize: true,
         }),
+        memory_scale: 1.0,
     }
 }
 

@@ -97,7 +97,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             checkpoint_every: args.checkpoint_every,
             more_datasets: sources.collect(),
             init,
+            memory_scale: 1.0,
         };
+        let mut spec = spec;
+        spec.apply_memory_scale()?;
         (trainer::train(spec, &out, options), out)
     };
     let result = match result {

@@ -49,6 +49,10 @@ pub struct Progress {
     pub wall_s: f64,
     /// Loss of the last step.
     pub last_loss: Option<f64>,
+    /// Mean pairwise test cosine per environment, one row per evaluation (before training
+    /// first).
+    #[serde(default)]
+    pub cosines: Vec<Vec<f64>>,
 }
 
 /// Counters of one environment in progress.
@@ -62,6 +66,9 @@ pub struct EnvCounters {
     pub skipped: u64,
     /// Images through the model.
     pub images: u64,
+    /// Frames written to the memory.
+    #[serde(default)]
+    pub writes: u64,
 }
 
 impl Progress {
@@ -78,6 +85,7 @@ impl Progress {
             current: EnvCounters::default(),
             wall_s: 0.0,
             last_loss: None,
+            cosines: Vec::new(),
         }
     }
 
@@ -246,6 +254,9 @@ impl Trainer {
             if old.join(STATE).exists() {
                 dir = old;
             } else {
+                // starting over: nothing logged so far stands
+                super::logs::truncate_steps_after(&self.dir.steps(), 0)?;
+                super::logs::truncate_memory_after(&self.dir.memory(), 0, None)?;
                 return Ok(());
             }
         }
@@ -275,6 +286,9 @@ impl Trainer {
         self.miner = state.miner;
         self.rng = state.rng.restore()?;
         self.progress = state.progress;
+        super::logs::truncate_steps_after(&self.dir.steps(), self.progress.global_step)?;
+        let started = self.progress.env_started.then_some(self.progress.env);
+        super::logs::truncate_memory_after(&self.dir.memory(), self.progress.env, started)?;
         let last = self.progress.env.min(self.sequence.len().saturating_sub(1));
         for env in 0..=last {
             self.book.load_environment(&self.sequence, env)?;

@@ -85,14 +85,34 @@ pub fn describe(
     Ok(l2_normalize(&Tensor::cat(&parts, 0)?)?)
 }
 
-/// R@100P of `model` on one test set.
+/// What one evaluation measured on one environment.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnvScore {
+    /// R@100P.
+    pub r100p: f64,
+    /// Mean cosine similarity over pairs of distinct test frames: near 1 when the model maps
+    /// every image to the same descriptor (collapse).
+    pub mean_cosine: f64,
+}
+
+/// Mean of the off-diagonal entries of an n×n row-major matrix.
+fn off_diagonal_mean(sim: &[f32], n: usize) -> f64 {
+    if n < 2 {
+        return 0.0;
+    }
+    let total: f64 = sim.iter().map(|&v| v as f64).sum();
+    let diagonal: f64 = (0..n).map(|i| sim[i * n + i] as f64).sum();
+    (total - diagonal) / (n * (n - 1)) as f64
+}
+
+/// R@100P (and the mean pairwise cosine) of `model` on one test set.
 pub fn evaluate_one(
     model: &Model,
     sequence: &EnvSequence,
     set: &TestSet,
     size: [usize; 2],
     bar: &ProgressBar,
-) -> anyhow::Result<f64> {
+) -> anyhow::Result<EnvScore> {
     let dataset = &sequence.datasets()[set.dataset];
     let g = describe(model, dataset, &set.local, size, bar)?;
     let sim: Vec<f32> = g
@@ -106,22 +126,34 @@ pub fn evaluate_one(
         set.env
     );
     let n = set.n;
+    let mean_cosine = off_diagonal_mean(&sim, n);
     let sim = SquareMatrix::new(&sim, n).map_err(|e| anyhow::anyhow!("{e}"))?;
     let rel = SquareMatrix::new(&set.relevant, n).map_err(|e| anyhow::anyhow!("{e}"))?;
-    r100p_per_query(sim, rel)
+    let r100p = r100p_per_query(sim, rel)
         .map_err(|e| anyhow::anyhow!("{e}"))
-        .with_context(|| format!("R@100P on {}", set.env))
+        .with_context(|| format!("R@100P on {}", set.env))?;
+    Ok(EnvScore { r100p, mean_cosine })
 }
 
-/// One row of the evaluation matrix: R@100P on every environment.
+/// One row of the evaluation matrix: the scores on every environment.
 pub fn evaluate_all(
     model: &Model,
     sequence: &EnvSequence,
     sets: &[TestSet],
     size: [usize; 2],
     bar: &ProgressBar,
-) -> anyhow::Result<Vec<f64>> {
+) -> anyhow::Result<Vec<EnvScore>> {
     sets.iter()
         .map(|s| evaluate_one(model, sequence, s, size, bar))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn off_diagonal_mean_leaves_out_self_similarity() {
+        // [[1, 0.5], [0.25, 1]] → (0.5 + 0.25) / 2
+        assert_eq!(super::off_diagonal_mean(&[1.0, 0.5, 0.25, 1.0], 2), 0.375);
+        assert_eq!(super::off_diagonal_mean(&[1.0], 1), 0.0);
+    }
 }

@@ -73,6 +73,7 @@ mod tests {
             positives: m,
             negatives: n,
             margin: 1.0,
+            require_distinct_candidates: true,
         }
     }
 
@@ -108,6 +109,7 @@ mod tests {
             positives: 1,
             negatives: 2,
             margin: 1.0,
+            require_distinct_candidates: true,
         };
         let out = triplet_loss(&desc, &shape, &mut HardMiner).unwrap();
         assert!((out.per_anchor[0] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-5);
@@ -123,6 +125,7 @@ mod tests {
             positives: 1,
             negatives: 1,
             margin: 1.0,
+            require_distinct_candidates: true,
         };
         let out = triplet_loss(v.as_tensor(), &shape, &mut HardMiner).unwrap();
         let grads = out.loss.backward().unwrap();

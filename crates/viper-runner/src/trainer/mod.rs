@@ -19,6 +19,7 @@
 mod checkpoint;
 pub(crate) mod eval;
 mod frames;
+pub mod logs;
 mod loss;
 mod sequence;
 
@@ -46,7 +47,7 @@ pub use frames::FrameId;
 pub use loss::{l2_normalize, triplet_loss, TripletLoss};
 pub use sequence::{EnvRef, EnvSequence};
 
-use crate::method::{MemoryConfig, MinerConfig, TripletShape};
+use crate::method::{MemoryConfig, MinerConfig, TeacherMode, TripletShape};
 use crate::optim::SgdMomentum;
 use crate::run::{RunDir, RunResult, RunSpec};
 use frames::FrameBook;
@@ -227,8 +228,34 @@ fn bar(len: u64, label: &str, options: &TrainOptions) -> ProgressBar {
 
 /// Outcome of one incoming batch.
 enum StepOutcome {
-    Trained { images: usize },
+    Trained { images: usize, log: StepLog },
     Skipped,
+}
+
+/// What a step measured, for `steps.jsonl`.
+struct StepLog {
+    losses: std::collections::BTreeMap<String, f64>,
+    total: f64,
+    grad_norm: f64,
+    miner_rank: Option<logs::MinerRank>,
+}
+
+/// ‖∇θ‖₂ over every trainable variable (f64 accumulation).
+fn gradient_norm(
+    grads: &candle_core::backprop::GradStore,
+    vars: &[(String, candle_core::Var)],
+) -> anyhow::Result<f64> {
+    let mut sum = 0.0f64;
+    for (_, v) in vars {
+        if let Some(g) = grads.get(v) {
+            sum += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(DType::F64)?
+                .to_scalar::<f64>()?;
+        }
+    }
+    Ok(sum.sqrt())
 }
 
 impl Trainer {
@@ -307,12 +334,16 @@ impl Trainer {
         self.sequence.names()
     }
 
-    fn evaluate(&self, sets: &[eval::TestSet], label: &str) -> anyhow::Result<Vec<f64>> {
+    /// R@100P on every environment; the mean pairwise cosines go to `progress.cosines`.
+    fn evaluate(&mut self, sets: &[eval::TestSet], label: &str) -> anyhow::Result<Vec<f64>> {
         let total: usize = sets.iter().map(|s| s.n).sum();
         let pb = bar(total as u64, label, &self.options);
-        let row = eval::evaluate_all(&self.model, &self.sequence, sets, self.size, &pb)?;
+        let scores = eval::evaluate_all(&self.model, &self.sequence, sets, self.size, &pb)?;
         pb.finish_and_clear();
-        Ok(row)
+        self.progress
+            .cosines
+            .push(scores.iter().map(|s| s.mean_cosine).collect());
+        Ok(scores.iter().map(|s| s.r100p).collect())
     }
 
     fn tuple_ids(&mut self) -> Option<Vec<FrameId>> {
@@ -325,6 +356,7 @@ impl Trainer {
             positives: shape.positives,
             negatives: shape.negatives,
             max_tries: MAX_TUPLE_TRIES,
+            require_distinct_candidates: shape.require_distinct_candidates,
         };
         let store = self.memory.store();
         let slot_datasets: Vec<usize> = store
@@ -431,7 +463,13 @@ impl Trainer {
         let images = self.images_tensor(&ids)?;
         let descriptors = self.model.forward(&images, Mode::Train)?;
         let teacher_descriptors = match (&self.teacher, self.regularization.needs_teacher()) {
-            (Some(t), true) => Some(t.forward(&images, Mode::Eval)?.detach()),
+            (Some(t), true) => {
+                let mode = match self.spec.method.training.teacher_mode {
+                    TeacherMode::Eval => Mode::Eval,
+                    TeacherMode::Train => Mode::Train,
+                };
+                Some(t.forward(&images, mode)?.detach())
+            }
             _ => None,
         };
         // relu(NaN) is 0 in candle, so a diverged model can still give a finite loss: check the
@@ -475,11 +513,30 @@ impl Trainer {
         }
         let grads = total.backward()?;
         self.regularization.after_backward(&grads, &self.vars)?;
+        let grad_norm = gradient_norm(&grads, &self.vars)?;
         self.optimizer.step(&grads)?;
         self.regularization.after_optimizer_step(&self.vars)?;
+        let miner_rank = logs::MinerRank::of(&self.miner);
         self.miner.observe(&triplet.per_anchor);
         self.progress.last_loss = Some(value as f64);
-        Ok(StepOutcome::Trained { images: ids.len() })
+        let mut losses = std::collections::BTreeMap::new();
+        losses.insert(
+            "triplet".to_string(),
+            triplet.loss.to_scalar::<f32>()? as f64,
+        );
+        for t in &terms {
+            let v = t.loss.to_scalar::<f32>()? as f64;
+            losses.insert(t.name.to_string(), t.weight * v);
+        }
+        Ok(StepOutcome::Trained {
+            images: ids.len(),
+            log: StepLog {
+                losses,
+                total: value as f64,
+                grad_norm,
+                miner_rank,
+            },
+        })
     }
 
     fn memory_ids(&self) -> HashSet<FrameId> {
@@ -499,11 +556,30 @@ impl Trainer {
         self.book.load_environment(&self.sequence, env)?;
         self.memory.begin_environment(&mut self.rng);
         self.regularization.begin_environment(env, &self.vars)?;
+        if env > 0 && !self.spec.method.training.carry_state_across_environments {
+            // a fresh process per environment, as the official code runs it
+            self.miner = miner_of(&self.spec.method.miner, self.spec.seed);
+            self.optimizer.reset_momentum();
+        }
         self.progress.begin_environment(env);
+        self.log_memory("start", env)?;
         Ok(())
     }
 
+    fn log_memory(&self, when: &str, env: usize) -> anyhow::Result<()> {
+        let names = self.env_names();
+        let record = logs::MemoryRecord {
+            when: when.to_string(),
+            env: names[env].clone(),
+            env_index: env,
+            writes: self.progress.current.writes,
+            stages: logs::composition(&self.memory, self.pairs.as_ref(), &names),
+        };
+        logs::append_line(&self.dir.memory(), &record)
+    }
+
     fn end_environment(&mut self, env: usize) -> anyhow::Result<()> {
+        self.log_memory("end", env)?;
         self.regularization.end_environment(&self.vars)?;
         self.teacher = Some(self.model.frozen_copy()?);
         if let Some(pairs) = &mut self.pairs {
@@ -587,16 +663,36 @@ impl Trainer {
                 continue;
             }
             let batch = batch?;
+            let written = batch.len() as u64;
             let t0 = Instant::now();
             let outcome = self.train_batch(batch, env)?;
             let dt = t0.elapsed().as_secs_f64();
+            self.progress.current.writes += written;
             self.progress.record(outcome_images(&outcome), dt);
+            let trained = matches!(outcome, StepOutcome::Trained { .. });
+            if let StepOutcome::Trained { images, log } = outcome {
+                let record = logs::StepRecord {
+                    env: name.to_string(),
+                    env_index: env,
+                    epoch: self.progress.epoch,
+                    batch: k,
+                    step: self.progress.global_step,
+                    images,
+                    losses: log.losses,
+                    total: log.total,
+                    grad_norm: log.grad_norm,
+                    miner_rank: log.miner_rank,
+                    memory: logs::stage_sizes(&self.memory, self.pairs.as_ref()),
+                    seconds: dt,
+                };
+                logs::append_line(&self.dir.steps(), &record)?;
+            }
             self.progress.batch = k + 1;
             pb.inc(1);
             if let Some(l) = self.progress.last_loss {
                 pb.set_message(format!("loss {l:.4}"));
             }
-            if matches!(outcome, StepOutcome::Trained { .. }) {
+            if trained {
                 let step = self.progress.global_step;
                 if self.spec.checkpoint_every > 0 && step.is_multiple_of(self.spec.checkpoint_every)
                 {
@@ -630,6 +726,7 @@ impl Trainer {
             evaluation,
             metrics,
             timings: self.progress.timings.clone(),
+            mean_cosine: self.progress.cosines.clone(),
             wall_s: self.progress.wall_s + self.session_start.elapsed().as_secs_f64(),
             peak_rss_bytes: crate::run::peak_rss_bytes(),
             git_revision: crate::run::git_revision(),
@@ -640,7 +737,7 @@ impl Trainer {
 
 fn outcome_images(o: &StepOutcome) -> Option<usize> {
     match o {
-        StepOutcome::Trained { images } => Some(*images),
+        StepOutcome::Trained { images, .. } => Some(*images),
         StepOutcome::Skipped => None,
     }
 }
