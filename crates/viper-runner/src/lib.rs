@@ -2,6 +2,7 @@
 //!
 //! * [`method`]: methods as data (memory, miner, triplet shape, regularizers, optimizer).
 //! * [`trainer`]: the one training loop for every method, evaluation, checkpoints and resume.
+//! * [`pretrain`]: `viper pretrain`, place classification on a procedural corpus (small profiles).
 //! * [`optim`]: SGD with momentum, PyTorch semantics (candle-nn's SGD has no momentum).
 //! * [`retrieval`]: a finished run's final model, top-1 retrieval on a test set (Fig. 3).
 //! * [`run`]: run identity and hash, run directory layout, `result.json` schema.
@@ -13,6 +14,7 @@ pub mod atomic;
 pub mod method;
 pub mod npy;
 pub mod optim;
+pub mod pretrain;
 pub mod retrieval;
 pub mod run;
 pub mod trainer;

@@ -27,6 +27,8 @@ enum Command {
     Model(cli::model::ModelArgs),
     /// Global descriptors (N×d .npy) of every image in a folder.
     Describe(cli::describe::DescribeArgs),
+    /// Pretrain a small profile's model on a procedural corpus disjoint from the benchmark.
+    Pretrain(cli::pretrain::PretrainArgs),
     /// Top-K cosine neighbours of query descriptors in a database, as JSON lines.
     Query(cli::describe::QueryArgs),
     /// Render the procedural benchmark worlds in the RobotCar, Nordland and TartanAir layouts.
@@ -44,6 +46,7 @@ fn main() -> ExitCode {
         Command::Dataset(args) => cli::dataset::run(args),
         Command::Model(args) => cli::model::run(args),
         Command::Describe(args) => cli::describe::run(args),
+        Command::Pretrain(args) => cli::pretrain::run(args),
         Command::Query(args) => cli::describe::run_query(args),
         Command::Synth(args) => cli::synth::run(args),
         Command::Train(args) => cli::train::run(args),

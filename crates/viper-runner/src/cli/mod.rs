@@ -4,5 +4,6 @@ pub mod dataset;
 pub mod describe;
 pub mod metrics;
 pub mod model;
+pub mod pretrain;
 pub mod synth;
 pub mod train;

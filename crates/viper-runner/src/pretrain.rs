@@ -1,0 +1,423 @@
+//! `viper pretrain`: a generic starting point for the small profiles, which have no ImageNet
+//! weights (PROTOCOL.md, Benchmark regime).
+//!
+//! The model (backbone + aggregator, as trained later) learns to classify the places of a
+//! procedural corpus ([`viper_synth::corpus`]: worlds, layouts and daylight looks disjoint from
+//! the benchmark's) with a large-margin cosine softmax (CosFace, Wang et al. 2018; the objective
+//! CosPlace, Berton et al. 2022, uses to train place recognition as classification): the
+//! L2-normalised descriptor is compared with one learned unit vector per place,
+//! `logits = s·(cos θ − m·[target])`, and cross-entropy is minimised. Why this objective:
+//! classification over many classes is what ImageNet pretraining is, it trains from a random
+//! initialisation without the collapse the triplet loss shows there (every negative pulls the
+//! descriptors apart, not only violated triplets), and it needs no pair mining. AdamW with a
+//! warm-up and cosine decay, as such training is usually run. Descriptors are centred on their
+//! batch mean inside the loss, and the GeM head's last bias absorbs the corpus mean afterwards
+//! (`fold_mean_into_bias`).
+//!
+//! Everything is deterministic in the config (seeded RNG, rendering and batches), and the config
+//! hash names the cached file in `cargo xtask` tasks.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rand::seq::index;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use viper_models::{AggregatorKind, Mode, Model, ModelProfile};
+use viper_synth::corpus::{render_corpus, Corpus, CorpusConfig};
+
+/// Everything that determines a pretrained model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainConfig {
+    /// Model profile (name or file).
+    pub profile: String,
+    /// `gem` or `netvlad`.
+    pub aggregator: String,
+    /// Seed of the initialisation and the batch order.
+    pub seed: u64,
+    /// The corpus.
+    pub corpus: CorpusConfig,
+    /// Optimizer steps.
+    pub steps: usize,
+    /// Places per batch.
+    pub places_per_batch: usize,
+    /// Views of each place per batch.
+    pub views_per_batch: usize,
+    /// Peak AdamW learning rate.
+    pub lr: f64,
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// Linear warm-up steps.
+    pub warmup: usize,
+    /// CosFace scale `s`.
+    pub scale: f64,
+    /// CosFace margin `m`.
+    pub margin: f64,
+    /// Centre the descriptors on their batch mean before the loss (see [`pretrain`]).
+    pub centre_batches: bool,
+}
+
+impl PretrainConfig {
+    /// The defaults: 48 worlds × 12 places × 6 views (3 456 images) rendered at the benchmark's
+    /// 96 × 128, 1 500 steps of 16 places × 2 views (5–10 min on one core for `cpu`). The
+    /// `quick` smoke profile gets a quarter of the corpus and 300 steps.
+    pub fn new(profile: &str, aggregator: &str, seed: u64) -> Self {
+        let smoke = profile == "quick";
+        Self {
+            profile: profile.to_string(),
+            aggregator: aggregator.to_string(),
+            seed,
+            corpus: CorpusConfig {
+                seed,
+                worlds: if smoke { 12 } else { 48 },
+                places_per_world: 12,
+                views_per_place: 6,
+                image_size: [96, 128],
+            },
+            steps: if smoke { 300 } else { 1500 },
+            places_per_batch: 16,
+            views_per_batch: 2,
+            lr: 1e-3,
+            weight_decay: 1e-4,
+            warmup: if smoke { 30 } else { 100 },
+            scale: 30.0,
+            margin: 0.35,
+            centre_batches: true,
+        }
+    }
+
+    /// SHA-256 (hex) of the config with the profile resolved to its contents.
+    pub fn hash(&self) -> String {
+        let mut value = serde_json::to_value(self).expect("config serialises");
+        if let Ok(p) = ModelProfile::load(&self.profile) {
+            value["profile"] = serde_json::to_value(p).expect("profile serialises");
+        }
+        let digest = Sha256::digest(value.to_string().as_bytes());
+        digest.iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        let c = &self.corpus;
+        anyhow::ensure!(
+            c.worlds * c.places_per_world >= self.places_per_batch && self.places_per_batch >= 2,
+            "a batch needs at least 2 places and the corpus at least places_per_batch places"
+        );
+        anyhow::ensure!(
+            (1..=c.views_per_place).contains(&self.views_per_batch),
+            "views_per_batch must lie in 1..=corpus.views_per_place"
+        );
+        anyhow::ensure!(
+            self.steps > 0 && self.lr > 0.0,
+            "steps and lr must be positive"
+        );
+        Ok(())
+    }
+}
+
+/// What pretraining measured.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PretrainReport {
+    /// The config.
+    pub config: PretrainConfig,
+    /// [`PretrainConfig::hash`].
+    pub hash: String,
+    /// (step, mean loss, batch top-1 accuracy) over windows of 50 steps.
+    pub curve: Vec<(usize, f64, f64)>,
+    /// Seconds rendering the corpus.
+    pub render_s: f64,
+    /// Seconds training.
+    pub train_s: f64,
+}
+
+/// The corpus images as CHW floats in [0, 1] at the model's input size, resized as a loader
+/// resizes frames (PIL bilinear with antialiasing).
+fn corpus_tensors(corpus: &Corpus, size: [usize; 2]) -> Vec<Vec<f32>> {
+    use rayon::prelude::*;
+    let [h, w] = corpus.image_size;
+    corpus
+        .images
+        .par_iter()
+        .map(|rgb| {
+            let mut chw = Vec::with_capacity(3 * size[0] * size[1]);
+            for ch in 0..3 {
+                let plane: Vec<f32> = (0..h * w).map(|i| rgb[3 * i + ch] as f32 / 255.0).collect();
+                let r =
+                    viper_datasets::resample::resize_antialiased(&plane, h, w, size[0], size[1]);
+                chw.extend(
+                    r.into_iter()
+                        .map(|v| (v * 255.0).round().clamp(0.0, 255.0) / 255.0),
+                );
+            }
+            chw
+        })
+        .collect()
+}
+
+/// Row-wise L2 normalisation (eps 1e-8).
+fn normalize_rows(x: &Tensor) -> anyhow::Result<Tensor> {
+    let norm = (x.sqr()?.sum_keepdim(1)?.sqrt()? + 1e-8)?;
+    Ok(x.broadcast_div(&norm)?)
+}
+
+/// CosFace loss and the batch's top-1 accuracy.
+fn cosface(
+    descriptors: &Tensor,
+    classes: &Var,
+    labels: &[usize],
+    scale: f64,
+    margin: f64,
+) -> anyhow::Result<(Tensor, f64)> {
+    let (b, device) = (labels.len(), descriptors.device());
+    let places = classes.dims()[0];
+    let cos = normalize_rows(descriptors)?.matmul(&normalize_rows(classes.as_tensor())?.t()?)?;
+    let mut onehot = vec![0f32; b * places];
+    for (i, &l) in labels.iter().enumerate() {
+        onehot[i * places + l] = 1.0;
+    }
+    let onehot = Tensor::from_vec(onehot, (b, places), device)?;
+    let logits = ((&cos - (&onehot * margin)?)? * scale)?;
+    // log-softmax from differentiable primitives; the max is a constant shift
+    let max = logits.max_keepdim(1)?.detach();
+    let shifted = logits.broadcast_sub(&max)?;
+    let log_z = shifted.exp()?.sum_keepdim(1)?.log()?;
+    let log_p = shifted.broadcast_sub(&log_z)?;
+    let loss = ((&log_p * &onehot)?.sum_all()? * (-1.0 / b as f64))?;
+    let predicted: Vec<u32> = cos.argmax(1)?.to_vec1()?;
+    let correct = predicted
+        .iter()
+        .zip(labels)
+        .filter(|(p, l)| **p as usize == **l)
+        .count();
+    Ok((loss, correct as f64 / b as f64))
+}
+
+/// Trains a model from its seed's random initialisation on the corpus.
+pub fn pretrain(
+    config: &PretrainConfig,
+    device: &Device,
+    quiet: bool,
+) -> anyhow::Result<(Model, PretrainReport)> {
+    config.validate()?;
+    let profile = ModelProfile::load(&config.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let aggregator: AggregatorKind = config
+        .aggregator
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!(e))?;
+    let t0 = Instant::now();
+    let corpus = render_corpus(&config.corpus);
+    let size = [profile.input_height, profile.input_width];
+    let images = corpus_tensors(&corpus, size);
+    let render_s = t0.elapsed().as_secs_f64();
+
+    let model = Model::new(&profile, aggregator, config.seed, DType::F32, device)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x7072_6574_7261_696e);
+    let d = model.descriptor_dim();
+    let init: Vec<f32> = (0..corpus.places * d)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
+    let classes = Var::from_tensor(&Tensor::from_vec(init, (corpus.places, d), device)?)?;
+    let mut vars: Vec<Var> = model.trainable_vars().into_iter().map(|(_, v)| v).collect();
+    vars.push(classes.clone());
+    let mut optimizer = AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr: config.lr,
+            weight_decay: config.weight_decay,
+            ..ParamsAdamW::default()
+        },
+    )?;
+    // views of each place, in corpus order
+    let per_place = config.corpus.views_per_place;
+    let pb = ProgressBar::new(config.steps as u64);
+    if quiet {
+        pb.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    pb.set_style(
+        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} (ETA {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_prefix("pretrain");
+    let t1 = Instant::now();
+    let (mut window_loss, mut window_acc, mut curve) = (0.0, 0.0, Vec::new());
+    let pixels = 3 * size[0] * size[1];
+    for step in 1..=config.steps {
+        optimizer.set_learning_rate(learning_rate(config, step));
+        let places = index::sample(&mut rng, corpus.places, config.places_per_batch);
+        let mut labels = Vec::new();
+        let mut data =
+            Vec::with_capacity(config.places_per_batch * config.views_per_batch * pixels);
+        for p in places {
+            for v in index::sample(&mut rng, per_place, config.views_per_batch) {
+                data.extend_from_slice(&images[p * per_place + v]);
+                labels.push(p);
+            }
+        }
+        let batch = Tensor::from_vec(data, (labels.len(), 3, size[0], size[1]), device)?;
+        let mut descriptors = model.forward(&batch, Mode::Train)?;
+        if config.centre_batches {
+            descriptors = descriptors.broadcast_sub(&descriptors.mean_keepdim(0)?)?;
+        }
+        let (loss, accuracy) =
+            cosface(&descriptors, &classes, &labels, config.scale, config.margin)?;
+        let value: f32 = loss.to_scalar()?;
+        anyhow::ensure!(
+            value.is_finite(),
+            "pretraining diverged at step {step} (loss {value})"
+        );
+        optimizer.backward_step(&loss)?;
+        window_loss += value as f64;
+        window_acc += accuracy;
+        if step % 50 == 0 || step == config.steps {
+            let n = (step - 1) % 50 + 1;
+            curve.push((step, window_loss / n as f64, window_acc / n as f64));
+            pb.set_message(format!(
+                "loss {:.3} acc {:.2}",
+                window_loss / n as f64,
+                window_acc / n as f64
+            ));
+            (window_loss, window_acc) = (0.0, 0.0);
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    if config.centre_batches {
+        fold_mean_into_bias(&model, &images, size)?;
+    }
+    let report = PretrainReport {
+        hash: config.hash(),
+        config: config.clone(),
+        curve,
+        render_s,
+        train_s: t1.elapsed().as_secs_f64(),
+    };
+    Ok((model, report))
+}
+
+/// The GeM head's last bias absorbs minus the mean corpus descriptor, so the descriptors the
+/// loss saw (centred) are the ones the model outputs: the mean subtraction of learned whitening
+/// (Radenović et al. 2018). A randomly initialised VGG maps every image to almost the same
+/// direction (mean pairwise cosine 0.9999); the loss on uncentred descriptors then sees almost
+/// no signal, which is why batches are centred. NetVLAD ends in a BatchNorm, which centres
+/// already: nothing to fold.
+fn fold_mean_into_bias(model: &Model, images: &[Vec<f32>], size: [usize; 2]) -> anyhow::Result<()> {
+    let Some((_, bias)) = model
+        .trainable_vars()
+        .into_iter()
+        .find(|(n, _)| n == "aggregator.mlp.2.bias")
+    else {
+        return Ok(());
+    };
+    let device = model.device();
+    let mut sum: Option<Tensor> = None;
+    for chunk in images.chunks(64) {
+        let data: Vec<f32> = chunk.iter().flatten().copied().collect();
+        let batch = Tensor::from_vec(data, (chunk.len(), 3, size[0], size[1]), device)?;
+        let part = model.forward(&batch, Mode::Eval)?.detach().sum(0)?;
+        sum = Some(match sum {
+            Some(s) => (s + part)?,
+            None => part,
+        });
+    }
+    if let Some(sum) = sum {
+        let mean = (sum / images.len() as f64)?;
+        bias.set(&(bias.as_tensor() - mean)?)?;
+    }
+    Ok(())
+}
+
+/// Linear warm-up to `lr`, then cosine decay to `lr / 20`.
+fn learning_rate(c: &PretrainConfig, step: usize) -> f64 {
+    if step <= c.warmup {
+        return c.lr * step as f64 / c.warmup.max(1) as f64;
+    }
+    let t = (step - c.warmup) as f64 / (c.steps - c.warmup).max(1) as f64;
+    let floor = c.lr / 20.0;
+    floor + 0.5 * (c.lr - floor) * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
+/// Trains and writes `out` (the model, as `viper model init` writes one) and `out` with the
+/// extension `.json` (the report), both atomically.
+pub fn pretrain_to(
+    config: &PretrainConfig,
+    out: &Path,
+    device: &Device,
+    quiet: bool,
+) -> anyhow::Result<PretrainReport> {
+    let (model, report) = pretrain(config, device, quiet)?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    crate::atomic::write_json(&out.with_extension("json"), &report)?;
+    model
+        .save(out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cosface_matches_the_formula_on_a_hand_example() {
+        // two descriptors, two classes: cos = [[1, 0], [0.6, 0.8]] (rows already unit length)
+        let dev = Device::Cpu;
+        let g = Tensor::new(&[[2f32, 0.0], [3.0, 4.0]], &dev).unwrap();
+        let w = Var::from_tensor(&Tensor::new(&[[1f32, 0.0], [0.0, 1.0]], &dev).unwrap()).unwrap();
+        let (s, m) = (2.0, 0.5);
+        let (loss, acc) = cosface(&g, &w, &[0, 1], s, m).unwrap();
+        // row 0: logits [2(1-0.5), 0] = [1, 0]; -log softmax_0 = log(1 + e^-1)
+        // row 1: logits [1.2, 2(0.8-0.5)] = [1.2, 0.6]; -log softmax_1 = log(1 + e^0.6)
+        let want = ((1.0f64 + (-1.0f64).exp()).ln() + (1.0f64 + 0.6f64.exp()).ln()) / 2.0;
+        let got: f32 = loss.to_scalar().unwrap();
+        assert!((got as f64 - want).abs() < 1e-5, "{got} vs {want}");
+        assert_eq!(acc, 1.0, "argmax of cos: class 0, then class 1 (0.8 > 0.6)");
+        // every input gets a gradient
+        let gv = Var::from_tensor(&g).unwrap();
+        let (loss, _) = cosface(gv.as_tensor(), &w, &[0, 1], s, m).unwrap();
+        let grads = loss.backward().unwrap();
+        assert!(grads.get(gv.as_tensor()).is_some() && grads.get(w.as_tensor()).is_some());
+    }
+
+    #[test]
+    fn learning_rate_warms_up_then_decays_to_a_twentieth() {
+        let mut c = PretrainConfig::new("quick", "gem", 0);
+        (c.steps, c.warmup, c.lr) = (110, 10, 1.0);
+        assert!((learning_rate(&c, 5) - 0.5).abs() < 1e-12);
+        assert!((learning_rate(&c, 10) - 1.0).abs() < 1e-12);
+        assert!((learning_rate(&c, 60) - (0.05 + 0.5 * 0.95)).abs() < 1e-12);
+        assert!((learning_rate(&c, 110) - 0.05).abs() < 1e-12);
+    }
+
+    #[test]
+    fn hash_changes_with_the_config_and_not_otherwise() {
+        let a = PretrainConfig::new("quick", "gem", 0);
+        assert_eq!(a.hash(), PretrainConfig::new("quick", "gem", 0).hash());
+        let mut b = a.clone();
+        b.steps += 1;
+        assert_ne!(a.hash(), b.hash());
+        assert_ne!(a.hash(), PretrainConfig::new("quick", "netvlad", 0).hash());
+    }
+
+    #[test]
+    fn a_short_pretraining_lowers_the_loss() {
+        let mut c = PretrainConfig::new("quick", "gem", 0);
+        c.corpus.worlds = 2;
+        c.corpus.places_per_world = 4;
+        c.corpus.views_per_place = 2;
+        c.corpus.image_size = [32, 48];
+        c.places_per_batch = 8;
+        (c.steps, c.warmup) = (100, 10);
+        let (_, report) = pretrain(&c, &Device::Cpu, true).unwrap();
+        let (first, last) = (report.curve[0].1, report.curve.last().unwrap().1);
+        assert!(last < 0.7 * first, "loss {first} → {last}");
+    }
+}
