@@ -27,9 +27,13 @@ pub struct TableArgs {
     /// Seeds per cell (0..N); with N > 1 the table shows mean ± std.
     #[arg(long, default_value_t = 1)]
     pub seeds: u64,
-    /// Parallel `viper train` processes.
-    #[arg(long, default_value_t = 1)]
+    /// Parallel `viper train` processes (default: one per core; each gets cores / jobs threads).
+    #[arg(long, default_value_t = cells::available_cores())]
     pub jobs: usize,
+    /// Start every cell from the seed's random initialisation instead of the profile's
+    /// pretrained model (`viper pretrain`, made once and cached; small VGG profiles only).
+    #[arg(long)]
+    pub from_scratch: bool,
     /// Only print the `viper train` command of every cell (for a cluster scheduler) and exit.
     #[arg(long)]
     pub print_commands: bool,
@@ -69,7 +73,7 @@ impl TableSetup {
         };
         let data_root = match &args.data_root {
             Some(d) => d.clone(),
-            None if args.collect => cells::output_dir().join("worlds").join(&args.profile),
+            None if args.collect => cells::worlds_dir(&args.profile),
             None => cells::ensure_worlds(&viper, &args.profile)?,
         };
         let synthetic_specs = args
@@ -81,6 +85,36 @@ impl TableSetup {
             data_root,
             synthetic_specs,
         })
+    }
+
+    /// The pretrained starting model of each of `aggregators` (none with `--from-scratch` or for
+    /// a profile without pretraining).
+    pub fn pretrained<'a>(
+        &self,
+        args: &TableArgs,
+        aggregators: impl Iterator<Item = &'a str>,
+    ) -> anyhow::Result<std::collections::HashMap<String, viper_runner::run::InitWeights>> {
+        if args.from_scratch || !cells::wants_pretraining(&args.profile) {
+            return Ok(Default::default());
+        }
+        let mut aggs: Vec<String> = aggregators.map(str::to_string).collect();
+        aggs.sort();
+        aggs.dedup();
+        let tag = Runner {
+            viper: self.viper.clone(),
+            data_root: self.data_root.clone(),
+            profile: args.profile.clone(),
+            jobs: args.jobs,
+        }
+        .profile_tag();
+        cells::ensure_pretrained(
+            &self.viper,
+            &args.profile,
+            &tag,
+            &aggs,
+            args.jobs,
+            !args.collect,
+        )
     }
 
     /// The dataset spec a cell on dataset `d` uses.
@@ -117,6 +151,12 @@ pub const TABLE3: &[(&str, &str, &str, &str)] = &[
     ("Memory", "gem", "Multi-stage (VIPeR)", "viper"),
     ("Distillation", "gem", "RKD", "viper-rkd"),
     ("Distillation", "gem", "AKD", "viper-akd"),
+    (
+        "Distillation",
+        "gem",
+        "PKD, paper scale 1/√d",
+        "viper-pkd-paper",
+    ),
     ("Distillation", "gem", "PKD (VIPeR)", "viper"),
 ];
 
@@ -233,6 +273,7 @@ pub fn run_table(
         profile: args.profile.clone(),
         jobs: args.jobs,
     };
+    let inits = setup.pretrained(args, rows.iter().map(|r| r.1))?;
     let mut cells = Vec::new();
     // Deduplicate: Table III lists VIPeR in several blocks; it runs once.
     let mut index = std::collections::HashMap::new();
@@ -248,7 +289,7 @@ pub fn run_table(
                         aggregator: agg.to_string(),
                         seed,
                         more_datasets: Vec::new(),
-                        init: None,
+                        init: inits.get(*agg).cloned(),
                     });
                     cells.len() - 1
                 });

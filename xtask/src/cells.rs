@@ -77,22 +77,41 @@ pub fn build_viper(workspace: &Path) -> anyhow::Result<PathBuf> {
     Ok(workspace.join("target").join("release").join("viper"))
 }
 
+/// The synth profile the worlds of a model profile come from: `quick` for `quick`, `default`
+/// otherwise.
+fn synth_profile(profile: &str) -> &'static str {
+    if profile == "quick" {
+        "quick"
+    } else {
+        "default"
+    }
+}
+
+/// Where the worlds of a model profile are cached: `target/viper/worlds/<profile>-<hash>`, the
+/// hash of the synth settings, so worlds made by another revision's settings are never reused.
+pub fn worlds_dir(profile: &str) -> PathBuf {
+    let kind = synth_profile(profile)
+        .parse::<viper_synth::Profile>()
+        .expect("a named synth profile");
+    let config = serde_json::to_string(&viper_synth::SynthConfig::profile(kind, 0))
+        .expect("synth config serialises");
+    let hash = viper_runner::run::text_sha256(&config);
+    output_dir()
+        .join("worlds")
+        .join(format!("{profile}-{}", &hash[..8]))
+}
+
 /// Generates the synthetic worlds of a profile once (`viper synth`), cached under
-/// `target/viper/worlds/<profile>`; returns the data root.
+/// [`worlds_dir`]; returns the data root.
 pub fn ensure_worlds(viper: &Path, profile: &str) -> anyhow::Result<PathBuf> {
-    let dir = output_dir().join("worlds").join(profile);
+    let dir = worlds_dir(profile);
     let complete = ["robotcar", "nordland", "tartanair"]
         .iter()
         .all(|d| dir.join(d).is_dir());
     if complete {
         return Ok(dir);
     }
-    // The synth profiles: `quick` for the quick model profile, `default` otherwise.
-    let synth_profile = if profile == "quick" {
-        "quick"
-    } else {
-        "default"
-    };
+    let synth_profile = synth_profile(profile);
     eprintln!(
         "generating the {synth_profile} synthetic worlds into {} (once)…",
         dir.display()
@@ -107,6 +126,116 @@ pub fn ensure_worlds(viper: &Path, profile: &str) -> anyhow::Result<PathBuf> {
         bail!("viper synth failed");
     }
     Ok(dir)
+}
+
+/// Whether a profile starts from a `viper pretrain` model: the small VGG profiles, which have
+/// no ImageNet weights (`paper` starts from user-supplied torchvision weights, DINOv2 from its
+/// own).
+pub fn wants_pretraining(profile: &str) -> bool {
+    match viper_models::ModelProfile::load(profile) {
+        Ok(p) => p.backbone == viper_models::BackboneKind::Vgg19 && p.name != "paper",
+        Err(_) => false,
+    }
+}
+
+/// The pretrained starting model of each aggregator (`viper pretrain`), made once and cached
+/// under `target/viper/pretrained/<profile>/<aggregator>-<config hash>.safetensors`; the
+/// aggregators missing from the cache are pretrained `jobs` at a time.
+pub fn ensure_pretrained(
+    viper: &Path,
+    profile: &str,
+    tag: &str,
+    aggregators: &[String],
+    jobs: usize,
+    may_train: bool,
+) -> anyhow::Result<std::collections::HashMap<String, viper_runner::run::InitWeights>> {
+    let dir = output_dir().join("pretrained").join(tag);
+    let mut paths = Vec::new();
+    for agg in aggregators {
+        let out = Command::new(viper)
+            .args(["pretrain", "--profile", profile, "--aggregator", agg])
+            .args(["--out", "unused.safetensors", "--print-hash"])
+            .output()
+            .context("running viper pretrain --print-hash")?;
+        if !out.status.success() {
+            bail!(
+                "viper pretrain --print-hash failed: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+        }
+        let hash = String::from_utf8_lossy(&out.stdout).trim().to_string();
+        paths.push((
+            agg.clone(),
+            dir.join(format!("{agg}-{}.safetensors", &hash[..12])),
+        ));
+    }
+    let missing: Vec<&(String, PathBuf)> = paths.iter().filter(|(_, p)| !p.exists()).collect();
+    if !missing.is_empty() && !may_train {
+        bail!(
+            "no pretrained model at {} (run the task without --collect first, or pass              --from-scratch)",
+            missing[0].1.display()
+        );
+    }
+    let jobs = jobs.clamp(1, missing.len().max(1));
+    let threads = (available_cores() / jobs).max(1).to_string();
+    let queue = Mutex::new(missing.into_iter().collect::<VecDeque<_>>());
+    let failures = Mutex::new(Vec::<String>::new());
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| loop {
+                let Some((agg, path)) = queue.lock().expect("queue lock").pop_front() else {
+                    break;
+                };
+                let t0 = Instant::now();
+                eprintln!(
+                    "pretraining the {profile} {agg} model (once; cached as {})…",
+                    path.display()
+                );
+                let out = Command::new(viper)
+                    .args([
+                        "pretrain",
+                        "--profile",
+                        profile,
+                        "--aggregator",
+                        agg,
+                        "--quiet",
+                    ])
+                    .arg("--out")
+                    .arg(path)
+                    .env("RAYON_NUM_THREADS", &threads)
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::piped())
+                    .output();
+                match out {
+                    Ok(o) if o.status.success() => eprintln!(
+                        "pretrained {profile} {agg} in {:.0} s",
+                        t0.elapsed().as_secs_f64()
+                    ),
+                    Ok(o) => failures.lock().expect("failure lock").push(format!(
+                        "{agg}: {}",
+                        String::from_utf8_lossy(&o.stderr).trim()
+                    )),
+                    Err(e) => failures
+                        .lock()
+                        .expect("failure lock")
+                        .push(format!("{agg}: {e}")),
+                }
+            });
+        }
+    });
+    let failures = failures.into_inner().expect("failure lock");
+    if !failures.is_empty() {
+        bail!("pretraining failed: {}", failures.join("; "));
+    }
+    paths
+        .into_iter()
+        .map(|(agg, path)| Ok((agg, viper_runner::run::InitWeights::of(&path)?)))
+        .collect()
+}
+
+/// Cores this process may use.
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 /// A command as one POSIX shell line (arguments single-quoted when needed).
@@ -143,7 +272,7 @@ impl Runner {
 
     /// The run spec of a cell (what `viper train` will record).
     pub fn spec(&self, cell: &Cell) -> anyhow::Result<RunSpec> {
-        Ok(RunSpec {
+        let mut spec = RunSpec {
             dataset: cell.dataset.clone(),
             root: self.data_root.clone(),
             method: viper_runner::method::builtin(&cell.method)?,
@@ -160,7 +289,10 @@ impl Runner {
                 })
                 .collect(),
             init: cell.init.clone(),
-        })
+            memory_scale: 1.0,
+        };
+        spec.apply_memory_scale()?;
+        Ok(spec)
     }
 
     /// The run directory of a cell.
@@ -280,8 +412,13 @@ impl Runner {
     fn run_one(&self, cell: &Cell) -> anyhow::Result<RunResult> {
         let dir = self.run_dir(cell)?;
         std::fs::create_dir_all(dir.parent().expect("run dirs have a parent"))?;
-        let out = self
-            .command(cell)?
+        let threads = (available_cores() / self.jobs.max(1)).max(1).to_string();
+        let mut cmd = self.command(cell)?;
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            // jobs × threads = cores: no process waits on another's spinning workers
+            cmd.env("RAYON_NUM_THREADS", threads);
+        }
+        let out = cmd
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .output()

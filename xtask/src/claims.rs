@@ -595,7 +595,16 @@ mod tests {
             t.rows.into_iter().map(|r| (r.group, r.label)).collect()
         };
         assert_eq!(paper(paper_table1()), ours(TABLE1));
-        assert_eq!(paper(paper_table3()), ours(TABLE3));
+        // Table III: ours adds rows the paper has not (the PKD-scale ablation), in order.
+        let extra = [(
+            "Distillation".to_string(),
+            "PKD, paper scale 1/√d".to_string(),
+        )];
+        let ours3: Vec<_> = ours(TABLE3)
+            .into_iter()
+            .filter(|r| !extra.contains(r))
+            .collect();
+        assert_eq!(paper(paper_table3()), ours3);
         // Printed order RobotCar, Nordland, TartanAir → ours TartanAir first.
         let t = paper_table1();
         assert_eq!(
