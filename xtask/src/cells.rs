@@ -460,6 +460,29 @@ mod tests {
     }
 
     #[test]
+    fn only_the_small_vgg_profiles_start_from_a_pretrained_model() {
+        assert!(wants_pretraining("cpu") && wants_pretraining("quick"));
+        assert!(
+            !wants_pretraining("paper"),
+            "paper starts from torchvision weights"
+        );
+        assert!(!wants_pretraining("dinov2-vits14"));
+        assert!(!wants_pretraining("no-such-profile"));
+    }
+
+    #[test]
+    fn worlds_are_cached_per_profile_and_synth_settings() {
+        let (cpu, quick) = (worlds_dir("cpu"), worlds_dir("quick"));
+        let name = |p: &Path| p.file_name().unwrap().to_string_lossy().into_owned();
+        assert!(name(&cpu).starts_with("cpu-") && name(&quick).starts_with("quick-"));
+        // cpu and paper share the default synth settings, quick has its own
+        let hash = |p: &Path| name(p).rsplit('-').next().unwrap().to_string();
+        assert_eq!(hash(&cpu), hash(&worlds_dir("paper")));
+        assert_ne!(hash(&cpu), hash(&quick));
+        assert_eq!(hash(&cpu).len(), 8);
+    }
+
+    #[test]
     fn shell_line_quotes_only_what_needs_it() {
         let mut cmd = Command::new("/bin/viper");
         cmd.args(["train", "--out", "a b", "it's"]);
