@@ -260,14 +260,18 @@ pub fn run(args: CrossArgs) -> anyhow::Result<Table> {
             cells,
         });
     }
-    let cells = per_dataset(&mut add, 0, "viper", "netvlad", &None);
+    // The VGG rows start where Table I's do: the profile's pretrained NetVLAD, if it has one.
+    let vgg_init = setup
+        .pretrained(t, std::iter::once("netvlad"))?
+        .remove("netvlad");
+    let cells = per_dataset(&mut add, 0, "viper", "netvlad", &vgg_init);
     rows.push(PlannedRow {
         group: VGG,
         label: "VIPeR (S.D.M.S)",
         kind: RowKind::PerDataset,
         cells,
     });
-    let cells = across(&mut add, 0, &None);
+    let cells = across(&mut add, 0, &vgg_init);
     rows.push(PlannedRow {
         group: VGG,
         label: "VIPeR (M.D.M.S)",
