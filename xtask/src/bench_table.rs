@@ -100,21 +100,7 @@ impl TableSetup {
         let mut aggs: Vec<String> = aggregators.map(str::to_string).collect();
         aggs.sort();
         aggs.dedup();
-        let tag = Runner {
-            viper: self.viper.clone(),
-            data_root: self.data_root.clone(),
-            profile: args.profile.clone(),
-            jobs: args.jobs,
-        }
-        .profile_tag();
-        cells::ensure_pretrained(
-            &self.viper,
-            &args.profile,
-            &tag,
-            &aggs,
-            args.jobs,
-            !args.collect,
-        )
+        cells::ensure_pretrained(&self.viper, &args.profile, &aggs, args.jobs, !args.collect)
     }
 
     /// The dataset spec a cell on dataset `d` uses.

@@ -93,9 +93,9 @@ pub fn worlds_dir(profile: &str) -> PathBuf {
     let kind = synth_profile(profile)
         .parse::<viper_synth::Profile>()
         .expect("a named synth profile");
-    let config = serde_json::to_string(&viper_synth::SynthConfig::profile(kind, 0))
+    let config = serde_json::to_value(viper_synth::SynthConfig::profile(kind, 0))
         .expect("synth config serialises");
-    let hash = viper_runner::run::text_sha256(&config);
+    let hash = viper_runner::run::canonical_hash(&config);
     output_dir()
         .join("worlds")
         .join(format!("{profile}-{}", &hash[..8]))
@@ -128,6 +128,18 @@ pub fn ensure_worlds(viper: &Path, profile: &str) -> anyhow::Result<PathBuf> {
     Ok(dir)
 }
 
+/// A profile as a directory name: a built-in name as is, a profile file by its stem
+/// (`/x/tiny-dino.toml` → `tiny-dino`), so run directories stay under `target/viper`.
+pub fn profile_tag(profile: &str) -> String {
+    let path = Path::new(profile);
+    match path.file_stem() {
+        Some(stem) if path.extension().is_some() || path.components().count() > 1 => {
+            stem.to_string_lossy().into_owned()
+        }
+        _ => profile.to_string(),
+    }
+}
+
 /// Whether a profile starts from a `viper pretrain` model: the small VGG profiles, which have
 /// no ImageNet weights (`paper` starts from user-supplied torchvision weights, DINOv2 from its
 /// own).
@@ -144,35 +156,27 @@ pub fn wants_pretraining(profile: &str) -> bool {
 pub fn ensure_pretrained(
     viper: &Path,
     profile: &str,
-    tag: &str,
     aggregators: &[String],
     jobs: usize,
     may_train: bool,
 ) -> anyhow::Result<std::collections::HashMap<String, viper_runner::run::InitWeights>> {
-    let dir = output_dir().join("pretrained").join(tag);
-    let mut paths = Vec::new();
-    for agg in aggregators {
-        let out = Command::new(viper)
-            .args(["pretrain", "--profile", profile, "--aggregator", agg])
-            .args(["--out", "unused.safetensors", "--print-hash"])
-            .output()
-            .context("running viper pretrain --print-hash")?;
-        if !out.status.success() {
-            bail!(
-                "viper pretrain --print-hash failed: {}",
-                String::from_utf8_lossy(&out.stderr).trim()
-            );
-        }
-        let hash = String::from_utf8_lossy(&out.stdout).trim().to_string();
-        paths.push((
-            agg.clone(),
-            dir.join(format!("{agg}-{}.safetensors", &hash[..12])),
-        ));
-    }
+    let dir = output_dir().join("pretrained").join(profile_tag(profile));
+    let paths: Vec<(String, PathBuf)> = aggregators
+        .iter()
+        .map(|agg| {
+            // the config `viper pretrain --profile P --aggregator A` trains (seed 0)
+            let hash = viper_runner::pretrain::PretrainConfig::new(profile, agg, 0).hash();
+            (
+                agg.clone(),
+                dir.join(format!("{agg}-{}.safetensors", &hash[..12])),
+            )
+        })
+        .collect();
     let missing: Vec<&(String, PathBuf)> = paths.iter().filter(|(_, p)| !p.exists()).collect();
     if !missing.is_empty() && !may_train {
         bail!(
-            "no pretrained model at {} (run the task without --collect first, or pass              --from-scratch)",
+            "no pretrained model at {} (run the task without --collect first, or pass \
+             --from-scratch)",
             missing[0].1.display()
         );
     }
@@ -258,16 +262,9 @@ pub fn shell_line(cmd: &Command) -> String {
 }
 
 impl Runner {
-    /// The profile as a directory name: a built-in name as is, a profile file by its stem
-    /// (`/x/tiny-dino.toml` → `tiny-dino`), so run directories stay under `target/viper`.
+    /// [`profile_tag`] of this runner's profile.
     pub fn profile_tag(&self) -> String {
-        let path = Path::new(&self.profile);
-        match path.file_stem() {
-            Some(stem) if path.extension().is_some() || path.components().count() > 1 => {
-                stem.to_string_lossy().into_owned()
-            }
-            _ => self.profile.clone(),
-        }
+        profile_tag(&self.profile)
     }
 
     /// The run spec of a cell (what `viper train` will record).

@@ -28,7 +28,6 @@ use rand::seq::index;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use viper_models::{AggregatorKind, Mode, Model, ModelProfile};
 use viper_synth::corpus::{render_corpus, Corpus, CorpusConfig};
 
@@ -99,8 +98,7 @@ impl PretrainConfig {
         if let Ok(p) = ModelProfile::load(&self.profile) {
             value["profile"] = serde_json::to_value(p).expect("profile serialises");
         }
-        let digest = Sha256::digest(value.to_string().as_bytes());
-        digest.iter().map(|b| format!("{b:02x}")).collect()
+        crate::run::canonical_hash(&value)
     }
 
     fn validate(&self) -> anyhow::Result<()> {

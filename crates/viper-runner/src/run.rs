@@ -92,14 +92,6 @@ impl InitWeights {
     }
 }
 
-/// SHA-256 (hex) of a string.
-pub fn text_sha256(text: &str) -> String {
-    Sha256::digest(text.as_bytes())
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
-
 /// SHA-256 (hex) of a file's contents, streamed.
 pub fn file_sha256(path: &Path) -> anyhow::Result<String> {
     let mut file =

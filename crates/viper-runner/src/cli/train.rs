@@ -87,7 +87,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             .context("--dataset is required without --resume")?;
         let method = method::resolve(&method)?;
         let init = args.init.as_deref().map(InitWeights::of).transpose()?;
-        let spec = RunSpec {
+        let mut spec = RunSpec {
             dataset: first.dataset,
             root: first.root,
             method,
@@ -99,7 +99,6 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             init,
             memory_scale: 1.0,
         };
-        let mut spec = spec;
         spec.apply_memory_scale()?;
         (trainer::train(spec, &out, options), out)
     };

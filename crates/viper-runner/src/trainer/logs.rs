@@ -183,8 +183,8 @@ pub fn append_line<T: Serialize>(path: &Path, record: &T) -> anyhow::Result<()> 
         .with_context(|| format!("writing {}", path.display()))
 }
 
-/// Keeps only the lines of a JSON Lines log whose `step` (steps.jsonl) is ≤ `step`, or whose
-/// position precedes the checkpoint (`keep` decides per parsed line); atomic rewrite.
+/// Keeps only the lines of a JSON Lines log that parse and that `keep` accepts (atomic
+/// rewrite); a missing log is left missing.
 fn retain_lines(path: &Path, keep: impl Fn(&serde_json::Value) -> bool) -> anyhow::Result<()> {
     if !path.exists() {
         return Ok(());

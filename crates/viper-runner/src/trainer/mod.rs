@@ -226,14 +226,9 @@ fn bar(len: u64, label: &str, options: &TrainOptions) -> ProgressBar {
     pb
 }
 
-/// Outcome of one incoming batch.
-enum StepOutcome {
-    Trained { images: usize, log: StepLog },
-    Skipped,
-}
-
-/// What a step measured, for `steps.jsonl`.
+/// What an optimizer step measured, for `steps.jsonl`.
 struct StepLog {
+    images: usize,
     losses: std::collections::BTreeMap<String, f64>,
     total: f64,
     grad_norm: f64,
@@ -416,12 +411,12 @@ impl Trainer {
         )?)
     }
 
-    /// One incoming batch: insert, then (maybe) one optimizer step.
+    /// One incoming batch: insert, then (maybe) one optimizer step; `None` when skipped.
     fn train_batch(
         &mut self,
         batch: viper_datasets::Batch,
         env: usize,
-    ) -> anyhow::Result<StepOutcome> {
+    ) -> anyhow::Result<Option<StepLog>> {
         let per_image = 3 * self.size[0] * self.size[1];
         let ids: Vec<FrameId> = (0..batch.len())
             .map(|k| FrameId {
@@ -444,7 +439,7 @@ impl Trainer {
         self.book.retain_images(&keep);
 
         let Some(mut ids) = self.tuple_ids() else {
-            return Ok(StepOutcome::Skipped);
+            return Ok(None);
         };
         let mut shape: TripletShape = self.spec.method.triplet;
         let replay = self.replay_triplets(shape.anchors);
@@ -528,15 +523,13 @@ impl Trainer {
             let v = t.loss.to_scalar::<f32>()? as f64;
             losses.insert(t.name.to_string(), t.weight * v);
         }
-        Ok(StepOutcome::Trained {
+        Ok(Some(StepLog {
             images: ids.len(),
-            log: StepLog {
-                losses,
-                total: value as f64,
-                grad_norm,
-                miner_rank,
-            },
-        })
+            losses,
+            total: value as f64,
+            grad_norm,
+            miner_rank,
+        }))
     }
 
     fn memory_ids(&self) -> HashSet<FrameId> {
@@ -665,19 +658,20 @@ impl Trainer {
             let batch = batch?;
             let written = batch.len() as u64;
             let t0 = Instant::now();
-            let outcome = self.train_batch(batch, env)?;
+            let trained = self.train_batch(batch, env)?;
             let dt = t0.elapsed().as_secs_f64();
             self.progress.current.writes += written;
-            self.progress.record(outcome_images(&outcome), dt);
-            let trained = matches!(outcome, StepOutcome::Trained { .. });
-            if let StepOutcome::Trained { images, log } = outcome {
+            self.progress
+                .record(trained.as_ref().map(|log| log.images), dt);
+            let stepped = trained.is_some();
+            if let Some(log) = trained {
                 let record = logs::StepRecord {
                     env: name.to_string(),
                     env_index: env,
                     epoch: self.progress.epoch,
                     batch: k,
                     step: self.progress.global_step,
-                    images,
+                    images: log.images,
                     losses: log.losses,
                     total: log.total,
                     grad_norm: log.grad_norm,
@@ -692,7 +686,7 @@ impl Trainer {
             if let Some(l) = self.progress.last_loss {
                 pb.set_message(format!("loss {l:.4}"));
             }
-            if trained {
+            if stepped {
                 let step = self.progress.global_step;
                 if self.spec.checkpoint_every > 0 && step.is_multiple_of(self.spec.checkpoint_every)
                 {
@@ -732,13 +726,6 @@ impl Trainer {
             git_revision: crate::run::git_revision(),
             version: env!("CARGO_PKG_VERSION").to_string(),
         })
-    }
-}
-
-fn outcome_images(o: &StepOutcome) -> Option<usize> {
-    match o {
-        StepOutcome::Trained { images, .. } => Some(*images),
-        StepOutcome::Skipped => None,
     }
 }
 
