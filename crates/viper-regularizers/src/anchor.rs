@@ -28,6 +28,8 @@ pub(crate) struct ImportanceAnchor {
     finished: usize,
     /// Images (or steps) averaged into `omega_current`.
     seen: f64,
+    /// Upper bound applied to Ω̄_old (None: unbounded). Not saved: it comes from the config.
+    omega_cap: Option<f64>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -132,10 +134,41 @@ impl ImportanceAnchor {
         if self.finished > 0 {
             let k = self.finished as f64;
             for (name, sum) in &self.omega_old_sum {
-                self.omega_old_mean.insert(name.clone(), (sum / k)?);
+                let mut mean = (sum / k)?;
+                if let Some(cap) = self.omega_cap {
+                    mean = mean.minimum(cap)?;
+                }
+                self.omega_old_mean.insert(name.clone(), mean);
             }
         }
         Ok(())
+    }
+
+    /// Clamp Ω̄_old to `max_curvature / 2`, so the penalty's curvature 2Ω̄ never exceeds
+    /// `max_curvature` along any element. The saved importances stay unclamped.
+    pub(crate) fn limit_curvature(&mut self, max_curvature: f64) -> Result<()> {
+        if !(max_curvature.is_finite() && max_curvature > 0.0) {
+            bail!("a curvature limit must be a finite number > 0, got {max_curvature}");
+        }
+        self.omega_cap = Some(max_curvature / 2.0);
+        self.refresh_mean()
+    }
+
+    /// Elements of Ω̄_old at the cap, and all elements (for the run's log).
+    pub(crate) fn capped_elements(&self) -> Result<(usize, usize)> {
+        let Some(cap) = self.omega_cap else {
+            return Ok((0, 0));
+        };
+        let (mut at_cap, mut total) = (0usize, 0usize);
+        for mean in self.omega_old_mean.values() {
+            let v: Vec<f64> = mean
+                .flatten_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_vec1()?;
+            at_cap += v.iter().filter(|&&x| x >= cap * (1.0 - 1e-6)).count();
+            total += v.len();
+        }
+        Ok((at_cap, total))
     }
 
     /// `Σ Ω̄_old (θ − θ*)²`, or `None` in the first environment (Ω̄_old = 0).

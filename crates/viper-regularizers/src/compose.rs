@@ -105,6 +105,40 @@ impl Regularization {
         Ok(total)
     }
 
+    /// Bounds the weighted curvature of every quadratic penalty (RMAS, MAS, EWC, SI) at
+    /// `max_curvature` per parameter element, i.e. clamps `λ·2Ω̄ ≤ max_curvature`.
+    ///
+    /// Why: a penalty `λ Σ Ω̄ (θ − θ*)²` adds curvature `2λΩ̄` along each element, and gradient
+    /// descent diverges on a quadratic whose curvature exceeds the optimizer's stability bound
+    /// (SGD with heavy-ball momentum β and learning rate η: `2(1+β)/η`). Ω̄ is estimated from
+    /// the data, so nothing keeps it below that bound: EWC's Ω̄ (mean squared gradient) reached
+    /// 7.08 on a bias where the bound allows 4.75, and the run diverged geometrically at the
+    /// predicted rate. The trainer passes a fraction of the bound, leaving the task loss its own
+    /// share of the stable region; elements below the cap are untouched.
+    pub fn limit_quadratic_curvature(&mut self, max_curvature: f64) -> Result<()> {
+        for t in &mut self.terms {
+            if t.weight > 0.0 {
+                let name = t.term.name();
+                t.term
+                    .limit_curvature(max_curvature / t.weight)
+                    .with_context(|| format!("regularizer {name}: limit_curvature"))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Per term with a curvature bound: (name, elements at the bound, elements bounded).
+    pub fn limited_elements(&self) -> Result<Vec<(&'static str, usize, usize)>> {
+        let mut out = Vec::new();
+        for t in &self.terms {
+            let (at, total) = t.term.limited_elements()?;
+            if total > 0 {
+                out.push((t.term.name(), at, total));
+            }
+        }
+        Ok(out)
+    }
+
     fn fan_out(
         &mut self,
         hook: &str,

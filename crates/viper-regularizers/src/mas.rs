@@ -120,6 +120,14 @@ impl Regularizer for OutputSensitivity {
         self.anchor.penalty(ctx.vars)
     }
 
+    fn limit_curvature(&mut self, max_curvature: f64) -> Result<()> {
+        self.anchor.limit_curvature(max_curvature)
+    }
+
+    fn limited_elements(&self) -> Result<(usize, usize)> {
+        self.anchor.capped_elements()
+    }
+
     fn end_environment(&mut self, _vars: &NamedVars) -> Result<()> {
         self.anchor.end()
     }

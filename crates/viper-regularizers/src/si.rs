@@ -143,6 +143,14 @@ impl Regularizer for Si {
         Ok(())
     }
 
+    fn limit_curvature(&mut self, max_curvature: f64) -> Result<()> {
+        self.anchor.limit_curvature(max_curvature)
+    }
+
+    fn limited_elements(&self) -> Result<(usize, usize)> {
+        self.anchor.capped_elements()
+    }
+
     fn end_environment(&mut self, vars: &NamedVars) -> Result<()> {
         self.anchor.env()?;
         let mut omega = BTreeMap::new();

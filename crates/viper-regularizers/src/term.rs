@@ -80,6 +80,19 @@ pub trait Regularizer: Send {
         Ok(())
     }
 
+    /// Bound the curvature of this term's (unweighted) loss along every parameter to
+    /// `max_curvature`, where the term knows its curvature in closed form. The quadratic anchors
+    /// (RMAS, MAS, EWC, SI: curvature 2Ω̄ per element) clamp Ω̄ to `max_curvature / 2`; other terms
+    /// ignore it. [`crate::Regularization::limit_quadratic_curvature`] explains why.
+    fn limit_curvature(&mut self, _max_curvature: f64) -> Result<()> {
+        Ok(())
+    }
+
+    /// (elements held at the [`Regularizer::limit_curvature`] bound, elements bounded), for logs.
+    fn limited_elements(&self) -> Result<(usize, usize)> {
+        Ok((0, 0))
+    }
+
     /// End the current environment: finalise its importance and remember that a teacher exists.
     fn end_environment(&mut self, vars: &NamedVars) -> Result<()>;
 

@@ -49,6 +49,12 @@ pub struct LoopOptions {
     /// official code (`teacher.eval()`); `train` runs it in the student's mode, so that
     /// student = teacher gives exactly zero distillation loss.
     pub teacher_mode: TeacherMode,
+    /// Bound on the curvature of every quadratic penalty (RMAS, MAS, EWC, SI), as a fraction of
+    /// the optimizer's stability bound ([`SgdConfig::max_stable_curvature`]): `λ·2Ω̄ ≤ κ·2(1+μ)/η`
+    /// per element ([`viper_regularizers::Regularization::limit_quadratic_curvature`]).
+    /// Default 0.5: the penalty alone may use half of the stable region, the task loss keeps the
+    /// rest. 0 turns the bound off (the official code, where EWC can diverge).
+    pub penalty_curvature_limit: f64,
 }
 
 impl Default for LoopOptions {
@@ -56,6 +62,7 @@ impl Default for LoopOptions {
         Self {
             carry_state_across_environments: false,
             teacher_mode: TeacherMode::Eval,
+            penalty_curvature_limit: 0.5,
         }
     }
 }
@@ -322,6 +329,10 @@ impl MethodConfig {
             }
             _ => {}
         }
+        let kappa = self.training.penalty_curvature_limit;
+        if !(kappa.is_finite() && (0.0..=1.0).contains(&kappa)) {
+            bail!("training.penalty_curvature_limit must lie in [0, 1] (0: no bound), got {kappa}");
+        }
         for (i, r) in self.regularizers.iter().enumerate() {
             r.validate()
                 .with_context(|| format!("regularizers[{i}] ({})", r.kind()))?;
@@ -450,6 +461,16 @@ mod tests {
         assert!(!m.training.carry_state_across_environments);
         assert_eq!(m.training.teacher_mode, TeacherMode::Eval);
         assert!(m.triplet.require_distinct_candidates);
+        assert_eq!(m.training.penalty_curvature_limit, 0.5);
+        for bad in [-0.1, 1.5, f64::NAN] {
+            let mut b = m.clone();
+            b.training.penalty_curvature_limit = bad;
+            let err = b.validate().unwrap_err().to_string();
+            assert!(err.contains("penalty_curvature_limit"), "{err}");
+        }
+        let mut off = m.clone();
+        off.training.penalty_curvature_limit = 0.0;
+        off.validate().unwrap();
     }
 
     #[test]

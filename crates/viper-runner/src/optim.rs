@@ -47,6 +47,22 @@ pub struct SgdConfig {
 }
 
 impl SgdConfig {
+    /// The largest curvature `h` of a quadratic `½hθ²` on which this optimizer does not diverge
+    /// (weight decay and clipping aside): `2(1+μ)/(η(1−d))` for heavy-ball momentum μ with
+    /// dampening d, `2(1+μ)/(η(1+2μ))` for Nesterov, from the roots of the update's
+    /// characteristic polynomial (the root at −1 crosses first). Used to bound the curvature of
+    /// the quadratic penalties (`training.penalty_curvature_limit`).
+    pub fn max_stable_curvature(&self) -> f64 {
+        let (m, d) = (self.momentum, self.dampening);
+        if self.nesterov {
+            2.0 * (1.0 + m) / (self.lr * (1.0 + 2.0 * m))
+        } else if m == 0.0 {
+            2.0 / self.lr
+        } else {
+            2.0 * (1.0 + m) / (self.lr * (1.0 - d))
+        }
+    }
+
     /// Checks the combinations PyTorch rejects, with a message naming the field.
     pub fn validate(&self) -> anyhow::Result<()> {
         if !(self.lr.is_finite() && self.lr > 0.0) {
@@ -223,6 +239,60 @@ fn clip_scale(vars: &[Var], grads: &GradStore, max: f64) -> candle_core::Result<
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// |θ| after `steps` of this optimizer on ½hθ² from θ = 1.
+    fn quadratic_run(config: SgdConfig, h: f64, steps: usize) -> f64 {
+        let dev = Device::Cpu;
+        let p = Var::from_tensor(&Tensor::new(&[1f64], &dev).unwrap()).unwrap();
+        let mut opt = SgdMomentum::new(vec![p.clone()], config).unwrap();
+        for _ in 0..steps {
+            let loss = (p.as_tensor().sqr().unwrap().sum_all().unwrap() * (0.5 * h)).unwrap();
+            opt.backward_step(&loss).unwrap();
+        }
+        p.as_tensor().to_vec1::<f64>().unwrap()[0].abs()
+    }
+
+    #[test]
+    fn max_stable_curvature_separates_convergence_from_divergence() {
+        for (momentum, dampening, nesterov) in [
+            (0.0, 0.0, false),
+            (0.9, 0.0, false),
+            (0.9, 0.5, false),
+            (0.5, 0.0, true),
+            (0.9, 0.0, true),
+        ] {
+            let c = SgdConfig {
+                lr: 0.002,
+                momentum,
+                dampening,
+                weight_decay: 0.0,
+                nesterov,
+                max_grad_norm: None,
+            };
+            let bound = c.max_stable_curvature();
+            let inside = quadratic_run(c, 0.97 * bound, 3000);
+            let outside = quadratic_run(c, 1.03 * bound, 3000);
+            assert!(
+                inside < 1e-3,
+                "μ {momentum} d {dampening} nesterov {nesterov}: |θ| {inside} at 0.97× the bound"
+            );
+            // diverged: large, or overflowed to inf/NaN
+            assert!(
+                outside.is_nan() || outside > 1e3,
+                "μ {momentum} d {dampening} nesterov {nesterov}: |θ| {outside} at 1.03× the bound"
+            );
+        }
+        // the figure quoted for EWC: μ 0.9, η 0.002 → 1900
+        let paper = SgdConfig {
+            lr: 0.002,
+            momentum: 0.9,
+            dampening: 0.0,
+            weight_decay: 0.0,
+            nesterov: false,
+            max_grad_norm: None,
+        };
+        assert!((paper.max_stable_curvature() - 1900.0).abs() < 1e-9);
+    }
 
     fn cfg(momentum: f64, dampening: f64, wd: f64, nesterov: bool) -> SgdConfig {
         SgdConfig {

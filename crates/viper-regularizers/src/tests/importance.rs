@@ -262,6 +262,62 @@ fn penalty_is_zero_at_the_anchor_and_its_gradient_is_two_lambda_omega_delta() {
     assert_all_close(&g, &want, 1e-12, "∂/∂θ = 2λΩ(θ − θ*)");
 }
 
+#[test]
+fn curvature_limit_clamps_the_weighted_curvature_and_only_above_the_bound() {
+    let vars = one_var("theta", rows(&[&[1.0, 2.0], &[-1.0, 0.5]]));
+    let c = rows(&[&[1.0, -2.0], &[0.5, 3.0]]);
+    let lambda = 200.0;
+    let terms = || {
+        Regularization::new(vec![WeightedTerm {
+            weight: lambda,
+            term: Box::new(Ewc::new(EwcNormaliser::Steps)),
+        }])
+    };
+    // λ·2Ω ≤ 1200 ⇔ Ω ≤ 3: of Ω = c² = [1, 4, 0.25, 9], 4 and 9 are clamped to 3.
+    let mut reg = terms();
+    reg.limit_quadratic_curvature(1200.0).unwrap();
+    reg.begin_environment(0, &vars).unwrap();
+    let y = Tensor::zeros((12, 2), candle_core::DType::F64, &Device::Cpu).unwrap();
+    let loss = (vars[0].1.as_tensor() * &c).unwrap().sum_all().unwrap();
+    reg.after_backward(&loss.backward().unwrap(), &vars)
+        .unwrap();
+    reg.end_environment(&vars).unwrap();
+    reg.begin_environment(1, &vars).unwrap();
+    assert_eq!(reg.limited_elements().unwrap(), vec![("ewc", 2, 4)]);
+    let delta = [0.5, -1.0, 2.0, 0.25];
+    let moved = (vars[0].1.as_tensor() + rows(&[&delta[..2], &delta[2..]])).unwrap();
+    vars[0].1.set(&moved).unwrap();
+    let ctx = StepContext {
+        descriptors: &y,
+        teacher_descriptors: None,
+        vars: &vars,
+    };
+    let penalty = reg.step_loss(&ctx).unwrap().unwrap();
+    // λ Σ min(Ω, 3) δ² = 200·(0.25 + 3 + 1 + 0.1875) = 887.5
+    assert_close(scalar(&penalty), 887.5, 1e-12, "clamped penalty");
+    // the saved importance keeps the unclamped values: a run without the bound resumes the same
+    let state = reg.export_state().unwrap();
+    let mut fresh = terms();
+    fresh.import_state(state, &Device::Cpu).unwrap();
+    assert_close(
+        scalar(&fresh.step_loss(&ctx).unwrap().unwrap()),
+        1162.5,
+        1e-12,
+        "unbounded",
+    );
+    fresh.limit_quadratic_curvature(1200.0).unwrap();
+    assert_close(
+        scalar(&fresh.step_loss(&ctx).unwrap().unwrap()),
+        887.5,
+        1e-12,
+        "bounded after import",
+    );
+    assert!(
+        fresh.limit_quadratic_curvature(0.0).is_err(),
+        "a zero bound is refused"
+    );
+}
+
 /// Quadratic L = Σ ½ a (θ − b)² under SGD with lr η: e_t = θ_t − b = r^t e_0 (r = 1 − ηa),
 /// g_t = a e_t, Δθ_t = −η g_t.
 const A: [f64; 2] = [1.0, 3.0];

@@ -289,7 +289,12 @@ impl Trainer {
             _ => None,
         };
         let miner = miner_of(&spec.method.miner, spec.seed);
-        let regularization = Regularization::from_configs(&spec.method.regularizers)?;
+        let mut regularization = Regularization::from_configs(&spec.method.regularizers)?;
+        let kappa = spec.method.training.penalty_curvature_limit;
+        if kappa > 0.0 {
+            regularization
+                .limit_quadratic_curvature(kappa * spec.method.optimizer.max_stable_curvature())?;
+        }
         let book = FrameBook::new(&sequence, size);
         let progress = Progress::new(sequence.len());
         Ok(Self {
@@ -549,6 +554,14 @@ impl Trainer {
         self.book.load_environment(&self.sequence, env)?;
         self.memory.begin_environment(&mut self.rng);
         self.regularization.begin_environment(env, &self.vars)?;
+        for (term, at, total) in self.regularization.limited_elements()? {
+            if env > 0 {
+                self.log(&format!(
+                    "{}: {term} penalty curvature bounded on {at} of {total} parameter elements",
+                    self.env_names()[env]
+                ));
+            }
+        }
         if env > 0 && !self.spec.method.training.carry_state_across_environments {
             // a fresh process per environment, as the official code runs it
             self.miner = miner_of(&self.spec.method.miner, self.spec.seed);
