@@ -10,7 +10,15 @@
 //! classification over many classes is what ImageNet pretraining is, it trains from a random
 //! initialisation without the collapse the triplet loss shows there (every negative pulls the
 //! descriptors apart, not only violated triplets), and it needs no pair mining. AdamW with a
-//! warm-up and cosine decay, as such training is usually run. Descriptors are centred on their
+//! warm-up and cosine decay, as such training is usually run, then a short phase of SGD with
+//! momentum at the benchmark's fine-tuning learning rate (0.002, 0.9; PROTOCOL.md, Training).
+//! Why the second phase: the benchmark fine-tunes with that SGD, and a network left by Adam can
+//! sit where SGD at that rate is unstable. Measured on the `cpu` GeM model after AdamW alone:
+//! the first Finetune steps on Nordland had gradient norms 6 → 13 with early-layer bias gradients
+//! 90× their weights, and the descriptors collapsed (mean cosine 0.998 after the first season;
+//! own-environment R@100P fell). ImageNet's VGG was itself trained with SGD, so its fine-tuning
+//! starts where SGD is stable; the SGD phase gives the small profiles the same property.
+//! Descriptors are centred on their
 //! batch mean inside the loss, and the GeM head's last bias absorbs the corpus mean afterwards
 //! (`fold_mean_into_bias`).
 //!
@@ -30,6 +38,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use viper_models::{AggregatorKind, Mode, Model, ModelProfile};
 use viper_synth::corpus::{render_corpus, Corpus, CorpusConfig};
+
+use crate::optim::{SgdConfig, SgdMomentum};
 
 /// Everything that determines a pretrained model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -61,6 +71,12 @@ pub struct PretrainConfig {
     pub margin: f64,
     /// Centre the descriptors on their batch mean before the loss (see [`pretrain`]).
     pub centre_batches: bool,
+    /// SGD-momentum steps after the AdamW steps (see [`pretrain`]); 0 skips the phase.
+    pub sgd_steps: usize,
+    /// Their learning rate, reached by a linear warm-up over the phase's first fifth.
+    pub sgd_lr: f64,
+    /// Their momentum.
+    pub sgd_momentum: f64,
 }
 
 impl PretrainConfig {
@@ -89,6 +105,10 @@ impl PretrainConfig {
             scale: 30.0,
             margin: 0.35,
             centre_batches: true,
+            // the benchmark's fine-tuning optimizer (PROTOCOL.md, Training: SGD 0.002, 0.9)
+            sgd_steps: if smoke { 60 } else { 400 },
+            sgd_lr: 2e-3,
+            sgd_momentum: 0.9,
         }
     }
 
@@ -114,6 +134,10 @@ impl PretrainConfig {
         anyhow::ensure!(
             self.steps > 0 && self.lr > 0.0,
             "steps and lr must be positive"
+        );
+        anyhow::ensure!(
+            self.sgd_steps == 0 || (self.sgd_lr > 0.0 && (0.0..1.0).contains(&self.sgd_momentum)),
+            "sgd_lr must be positive and sgd_momentum in [0, 1)"
         );
         Ok(())
     }
@@ -223,17 +247,29 @@ pub fn pretrain(
     let classes = Var::from_tensor(&Tensor::from_vec(init, (corpus.places, d), device)?)?;
     let mut vars: Vec<Var> = model.trainable_vars().into_iter().map(|(_, v)| v).collect();
     vars.push(classes.clone());
-    let mut optimizer = AdamW::new(
-        vars,
+    let mut adam = AdamW::new(
+        vars.clone(),
         ParamsAdamW {
             lr: config.lr,
             weight_decay: config.weight_decay,
             ..ParamsAdamW::default()
         },
     )?;
+    let mut sgd = SgdMomentum::new(
+        vars,
+        SgdConfig {
+            lr: config.sgd_lr,
+            momentum: config.sgd_momentum,
+            dampening: 0.0,
+            weight_decay: 0.0,
+            nesterov: false,
+            max_grad_norm: None,
+        },
+    )?;
+    let total_steps = config.steps + config.sgd_steps;
     // views of each place, in corpus order
     let per_place = config.corpus.views_per_place;
-    let pb = ProgressBar::new(config.steps as u64);
+    let pb = ProgressBar::new(total_steps as u64);
     if quiet {
         pb.set_draw_target(ProgressDrawTarget::hidden());
     }
@@ -246,8 +282,13 @@ pub fn pretrain(
     let t1 = Instant::now();
     let (mut window_loss, mut window_acc, mut curve) = (0.0, 0.0, Vec::new());
     let pixels = 3 * size[0] * size[1];
-    for step in 1..=config.steps {
-        optimizer.set_learning_rate(learning_rate(config, step));
+    for step in 1..=total_steps {
+        let adam_phase = step <= config.steps;
+        if adam_phase {
+            adam.set_learning_rate(learning_rate(config, step));
+        } else {
+            sgd.set_learning_rate(sgd_learning_rate(config, step - config.steps));
+        }
         let places = index::sample(&mut rng, corpus.places, config.places_per_batch);
         let mut labels = Vec::new();
         let mut data =
@@ -270,10 +311,14 @@ pub fn pretrain(
             value.is_finite(),
             "pretraining diverged at step {step} (loss {value})"
         );
-        optimizer.backward_step(&loss)?;
+        if adam_phase {
+            adam.backward_step(&loss)?;
+        } else {
+            sgd.backward_step(&loss)?;
+        }
         window_loss += value as f64;
         window_acc += accuracy;
-        if step % 50 == 0 || step == config.steps {
+        if step % 50 == 0 || step == total_steps {
             let n = (step - 1) % 50 + 1;
             curve.push((step, window_loss / n as f64, window_acc / n as f64));
             pb.set_message(format!(
@@ -339,6 +384,13 @@ fn learning_rate(c: &PretrainConfig, step: usize) -> f64 {
     let t = (step - c.warmup) as f64 / (c.steps - c.warmup).max(1) as f64;
     let floor = c.lr / 20.0;
     floor + 0.5 * (c.lr - floor) * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
+/// Linear warm-up over the SGD phase's first fifth to `sgd_lr`, then constant: the phase ends
+/// at the learning rate the benchmark fine-tunes with.
+fn sgd_learning_rate(c: &PretrainConfig, phase_step: usize) -> f64 {
+    let warmup = (c.sgd_steps / 5).max(1);
+    c.sgd_lr * (phase_step.min(warmup) as f64 / warmup as f64)
 }
 
 /// Trains and writes `out` (the model, as `viper model init` writes one) and `out` with the

@@ -83,6 +83,7 @@ fn the_hash_names_the_config() {
     assert!(base.chars().all(|c| c.is_ascii_hexdigit()));
     assert_eq!(base, hash(&[]));
     assert_ne!(base, hash(&["--steps", "7"]));
+    assert_ne!(base, hash(&["--sgd-steps", "7"]));
     assert_ne!(base, hash(&["--aggregator", "netvlad"]));
     assert_ne!(base, hash(&["--seed", "1"]));
 }
@@ -97,6 +98,8 @@ fn a_tiny_pretraining_writes_a_loadable_model_and_its_report() {
         "quick",
         "--steps",
         "3",
+        "--sgd-steps",
+        "2",
         "--quiet",
         "--out",
         s(&out),
@@ -110,6 +113,7 @@ fn a_tiny_pretraining_writes_a_loadable_model_and_its_report() {
         serde_json::from_str(&std::fs::read_to_string(out.with_extension("json")).unwrap())
             .unwrap();
     assert_eq!(report["config"]["steps"], 3);
+    assert_eq!(report["config"]["sgd_steps"], 2);
     assert_eq!(report["curve"].as_array().unwrap().len(), 1);
     // the file holds every tensor of a fresh quick GeM model, under the same names
     let names = viper(&[

@@ -25,9 +25,12 @@ pub struct PretrainArgs {
     /// Seed of the corpus, the initialisation and the batches.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Optimizer steps (default: the config's, 1500; 300 for quick).
+    /// AdamW steps (default: the config's, 1500; 300 for quick).
     #[arg(long)]
     pub steps: Option<usize>,
+    /// SGD steps after them at the fine-tuning learning rate (default: 400; 60 for quick).
+    #[arg(long)]
+    pub sgd_steps: Option<usize>,
     /// Peak learning rate (default: the config's).
     #[arg(long)]
     pub lr: Option<f64>,
@@ -55,6 +58,9 @@ pub fn config_of(args: &PretrainArgs) -> PretrainConfig {
         c.steps = steps;
         c.warmup = c.warmup.min(steps / 10);
     }
+    if let Some(steps) = args.sgd_steps {
+        c.sgd_steps = steps;
+    }
     c
 }
 
@@ -81,11 +87,12 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
     let report = pretrain_to(&config, &args.out, &device, args.quiet)?;
     let last = report.curve.last().copied().unwrap_or_default();
     println!(
-        "pretrained {} {} for {} steps ({:.0} s corpus, {:.0} s training): loss {:.3}, batch \
-         accuracy {:.2} → {}",
+        "pretrained {} {} for {} AdamW + {} SGD steps ({:.0} s corpus, {:.0} s training): loss \
+         {:.3}, batch accuracy {:.2} → {}",
         config.profile,
         config.aggregator,
         config.steps,
+        config.sgd_steps,
         report.render_s,
         report.train_s,
         last.1,
