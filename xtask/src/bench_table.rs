@@ -44,6 +44,33 @@ pub struct TableArgs {
     /// `cargo test` already built, to spare a third full compile).
     #[arg(long, value_name = "PATH")]
     pub viper_bin: Option<PathBuf>,
+    /// The per-environment score the table's AP/BWT/FWT summarise: r100p (the paper's), or
+    /// recall@1, recall@5, recall@10, recall@20 (recorded by every run; rendering another
+    /// metric from finished runs needs no retraining).
+    #[arg(long, default_value = "r100p", value_parser = parse_metric)]
+    pub metric: String,
+}
+
+/// The metrics every run records.
+pub const METRICS: [&str; 5] = ["r100p", "recall@1", "recall@5", "recall@10", "recall@20"];
+
+fn parse_metric(s: &str) -> Result<String, String> {
+    if METRICS.contains(&s) {
+        Ok(s.to_string())
+    } else {
+        Err(format!(
+            "unknown metric {s:?}; one of {}",
+            METRICS.join(", ")
+        ))
+    }
+}
+
+/// The output stem of a table on `metric` (`table1`, `table1-recall@5`).
+fn stem_of(stem: &str, metric: &str) -> String {
+    match metric {
+        "r100p" => stem.to_string(),
+        m => format!("{stem}-{m}"),
+    }
 }
 
 /// What every table task resolves before it plans cells: the `viper` binary (built unless only
@@ -156,11 +183,13 @@ pub fn display_name(dataset: &str) -> String {
     }
 }
 
-/// Builds the table from results: `results[(row, dataset)]` holds one result per seed.
+/// Builds the table from results: `results[(row, dataset)]` holds one result per seed, each
+/// summarised on `metric` ([`METRICS`]; a result that lacks it counts as missing).
 pub fn build_table(
     title: &str,
     rows: &[(&str, &str, &str, &str)],
     datasets: &[String],
+    metric: &str,
     results: &dyn Fn(usize, usize) -> Vec<RunResult>,
 ) -> Table {
     let metrics = ["AP", "BWT", "FWT"];
@@ -176,9 +205,10 @@ pub fn build_table(
             let mut cells = Vec::new();
             for d in 0..datasets.len() {
                 let runs = results(r, d);
-                let ap: Vec<f64> = runs.iter().map(|x| x.metrics.ap).collect();
-                let bwt: Vec<f64> = runs.iter().filter_map(|x| x.metrics.bwt).collect();
-                let fwt: Vec<f64> = runs.iter().filter_map(|x| x.metrics.fwt).collect();
+                let summaries: Vec<_> = runs.iter().filter_map(|x| x.metrics_of(metric)).collect();
+                let ap: Vec<f64> = summaries.iter().map(|m| m.ap).collect();
+                let bwt: Vec<f64> = summaries.iter().filter_map(|m| m.bwt).collect();
+                let fwt: Vec<f64> = summaries.iter().filter_map(|m| m.fwt).collect();
                 cells.extend([Stat::of(&ap), Stat::of(&bwt), Stat::of(&fwt)]);
             }
             Row {
@@ -286,7 +316,13 @@ pub fn run_table(
         for cell in &cells {
             println!("{}", cells::shell_line(&runner.command(cell)?));
         }
-        return Ok(build_table(title, &[], &args.datasets, &|_, _| Vec::new()));
+        return Ok(build_table(
+            title,
+            &[],
+            &args.datasets,
+            &args.metric,
+            &|_, _| Vec::new(),
+        ));
     }
     let results: Vec<Option<RunResult>> = if args.collect {
         cells
@@ -310,16 +346,38 @@ pub fn run_table(
             })
             .collect()
     };
-    let table = build_table(title, rows, &args.datasets, &lookup);
-    let checks = claims(&table);
+    let title = match args.metric.as_str() {
+        "r100p" => title.to_string(),
+        m => format!("{title} (on {m})"),
+    };
+    let table = build_table(&title, rows, &args.datasets, &args.metric, &lookup);
+    // The paper's claims are about R@100P; on another metric they are not checked.
+    let checks = match args.metric.as_str() {
+        "r100p" => claims(&table),
+        _ => Vec::new(),
+    };
     println!("{}", markdown_report(&table, &checks));
-    write_report(&table, &checks, stem)?;
+    write_report(&table, &checks, &stem_of(stem, &args.metric))?;
     Ok(table)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn metric_names_are_checked_and_name_the_output() {
+        let args = crate::parse_task_args::<TableArgs>(&["--metric", "recall@5"]);
+        assert_eq!(args.metric, "recall@5");
+        assert_eq!(crate::parse_task_args::<TableArgs>(&[]).metric, "r100p");
+        let err = parse_metric("recall@3").unwrap_err();
+        assert!(
+            err.contains("recall@3") && err.contains("recall@20"),
+            "{err}"
+        );
+        assert_eq!(stem_of("table1", "r100p"), "table1");
+        assert_eq!(stem_of("table1", "recall@1"), "table1-recall@1");
+    }
 
     #[test]
     fn a_missing_viper_bin_is_an_error_naming_it() {
@@ -351,7 +409,9 @@ mod tests {
 
     #[test]
     fn the_json_keeps_the_table_fields_and_adds_the_claims() {
-        let mut table = build_table("T", TABLE1, &["robotcar".into()], &|_, _| Vec::new());
+        let mut table = build_table("T", TABLE1, &["robotcar".into()], "r100p", &|_, _| {
+            Vec::new()
+        });
         // GeM Finetune's RobotCar BWT, one seed.
         table.rows[0].cells[1] = Stat::of(&[-0.05]);
         let checks = claims::table1(&table);

@@ -207,6 +207,11 @@ pub struct RunResult {
     /// the same descriptor).
     #[serde(default)]
     pub mean_cosine: Vec<Vec<f64>>,
+    /// recall@N evaluation matrices, one per cut-off N (1, 5, 10, 20), laid out like
+    /// `evaluation`, with their AP/BWT/FWT. Empty in results written before it existed, or
+    /// when a resumed run's earlier evaluations predate it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub recall: Vec<RecallEvaluation>,
     /// Total wall time of the run in seconds (resumed runs: summed over sessions).
     pub wall_s: f64,
     /// Peak resident memory (VmHWM) in bytes of the last session, when the OS reports it.
@@ -215,6 +220,65 @@ pub struct RunResult {
     pub git_revision: Option<String>,
     /// `viper` version.
     pub version: String,
+}
+
+/// The evaluation matrix of recall@`k` and its summaries.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecallEvaluation {
+    /// The cut-off N.
+    pub k: usize,
+    /// `matrix[i][j]`: recall@N on environment j after training environment i; `baseline`:
+    /// before training.
+    pub evaluation: viper_metrics::EvalMatrix,
+    /// AP/BWT/FWT of that matrix, as `RunResult::metrics` for R@100P.
+    pub metrics: viper_metrics::ContinualMetrics,
+}
+
+impl RecallEvaluation {
+    /// One matrix per cut-off from per-evaluation rows `rows[e][env][i]` (recall@`ks[i]`),
+    /// the first being the before-training row when `has_baseline`. Empty when the rows do not
+    /// cover every evaluation (a run resumed from a checkpoint older than recall@N).
+    pub fn from_rows(
+        ks: &[usize],
+        rows: &[Vec<Vec<f64>>],
+        has_baseline: bool,
+        trained_rows: usize,
+    ) -> anyhow::Result<Vec<Self>> {
+        if rows.len() != trained_rows + usize::from(has_baseline) {
+            return Ok(Vec::new());
+        }
+        let pick =
+            |row: &Vec<Vec<f64>>, i: usize| -> Vec<f64> { row.iter().map(|env| env[i]).collect() };
+        let mut out = Vec::with_capacity(ks.len());
+        for (i, &k) in ks.iter().enumerate() {
+            let (baseline, trained) = if has_baseline {
+                (Some(pick(&rows[0], i)), &rows[1..])
+            } else {
+                (None, rows)
+            };
+            let matrix = trained.iter().map(|r| pick(r, i)).collect();
+            let evaluation = viper_metrics::EvalMatrix::new(matrix, baseline)
+                .map_err(|e| anyhow::anyhow!("recall@{k} matrix: {e:?}"))?;
+            let metrics = evaluation.summary();
+            out.push(Self {
+                k,
+                evaluation,
+                metrics,
+            });
+        }
+        Ok(out)
+    }
+}
+
+impl RunResult {
+    /// The summaries of `metric`: `r100p` (the default), or `recall@N` for a recorded N.
+    pub fn metrics_of(&self, metric: &str) -> Option<&viper_metrics::ContinualMetrics> {
+        if metric == "r100p" {
+            return Some(&self.metrics);
+        }
+        let k: usize = metric.strip_prefix("recall@")?.parse().ok()?;
+        self.recall.iter().find(|r| r.k == k).map(|r| &r.metrics)
+    }
 }
 
 /// The environments of one dataset inside a multi-dataset run: `start..start + len`.
@@ -337,6 +401,29 @@ pub fn git_revision() -> Option<String> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn recall_matrices_split_the_rows_per_cut_off() {
+        // 2 environments, cut-offs [1, 5]: evaluation e, environment j → [r@1, r@5]
+        let rows = vec![
+            vec![vec![0.1, 0.2], vec![0.3, 0.4]], // before training
+            vec![vec![0.5, 0.6], vec![0.0, 0.1]], // after env 0
+            vec![vec![0.4, 0.5], vec![0.7, 0.9]], // after env 1
+        ];
+        let got = RecallEvaluation::from_rows(&[1, 5], &rows, true, 2).unwrap();
+        assert_eq!(got.len(), 2);
+        assert_eq!(got[0].k, 1);
+        assert_eq!(got[0].evaluation.baseline(), Some(&[0.1, 0.3][..]));
+        assert_eq!(got[1].evaluation.get(1, 1), 0.9);
+        assert_eq!(got[1].evaluation.get(0, 1), 0.1);
+        // AP of recall@1 = mean of P[i][j], i ≥ j: (0.5 + 0.4 + 0.7) / 3
+        assert!((got[0].metrics.ap - 1.6 / 3.0).abs() < 1e-12);
+        // rows that do not cover every evaluation (resumed from an older checkpoint): none
+        assert!(RecallEvaluation::from_rows(&[1, 5], &rows[1..], true, 2)
+            .unwrap()
+            .is_empty());
+    }
+
     use super::*;
 
     fn spec() -> RunSpec {

@@ -124,6 +124,37 @@ fn sigkill_and_resume_reproduce_the_uninterrupted_run() {
     for key in ["ap", "bwt", "fwt", "gem_acc", "gem_bwt", "gem_fwt"] {
         assert!(a["metrics"][key].as_f64().unwrap().is_finite(), "{key}");
     }
+    // recall@1/5/10/20 matrices of the same layout, identical after the resume, and monotone
+    // in N on every cell (a larger cut-off can only add hits)
+    assert_eq!(a["recall"], b["recall"], "resumed recall@N differs");
+    let recall = a["recall"].as_array().unwrap();
+    let ks: Vec<u64> = recall.iter().map(|r| r["k"].as_u64().unwrap()).collect();
+    assert_eq!(ks, [1, 5, 10, 20]);
+    let cells = |r: &serde_json::Value| -> Vec<f64> {
+        let e = &r["evaluation"];
+        let mut v: Vec<f64> = e["baseline"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        for row in e["matrix"].as_array().unwrap() {
+            assert_eq!(row.as_array().unwrap().len(), 4);
+            v.extend(row.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()));
+        }
+        v
+    };
+    let per_k: Vec<Vec<f64>> = recall.iter().map(cells).collect();
+    assert!(per_k
+        .iter()
+        .all(|c| c.len() == 20 && c.iter().all(|x| (0.0..=1.0).contains(x))));
+    for w in per_k.windows(2) {
+        assert!(
+            w[0].iter().zip(&w[1]).all(|(lo, hi)| lo <= hi),
+            "recall@N not monotone in N"
+        );
+    }
+    assert!(recall[0]["metrics"]["ap"].as_f64().unwrap().is_finite());
     let timings = a["timings"].as_array().unwrap();
     assert_eq!(timings.len(), 4);
     // Quick Nordland has 32 training frames per environment: the first environment (2 epochs)

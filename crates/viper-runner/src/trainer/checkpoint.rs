@@ -53,6 +53,10 @@ pub struct Progress {
     /// first).
     #[serde(default)]
     pub cosines: Vec<Vec<f64>>,
+    /// recall@N per evaluation (before training first), environment and cut-off
+    /// ([`super::eval::RECALL_KS`]). Empty in checkpoints written before it existed.
+    #[serde(default)]
+    pub recalls: Vec<Vec<Vec<f64>>>,
 }
 
 /// Counters of one environment in progress.
@@ -86,6 +90,7 @@ impl Progress {
             wall_s: 0.0,
             last_loss: None,
             cosines: Vec::new(),
+            recalls: Vec::new(),
         }
     }
 

@@ -9,7 +9,7 @@ use indicatif::ProgressBar;
 use viper_datasets::{Dataset, RelevanceCache, Split};
 
 use super::sequence::EnvSequence;
-use viper_metrics::{r100p_per_query, SquareMatrix};
+use viper_metrics::{r100p_per_query, recall_at_k, SquareMatrix};
 use viper_models::{Mode, Model};
 
 use super::loss::l2_normalize;
@@ -85,11 +85,18 @@ pub fn describe(
     Ok(l2_normalize(&Tensor::cat(&parts, 0)?)?)
 }
 
+/// The recall@N cut-offs every evaluation records (the VPR-methods-evaluation convention).
+pub const RECALL_KS: [usize; 4] = [1, 5, 10, 20];
+
 /// What one evaluation measured on one environment.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EnvScore {
     /// R@100P.
     pub r100p: f64,
+    /// recall@N for each of [`RECALL_KS`]: the same self-retrieval and relevance as R@100P, the
+    /// query left out of its database, queries without a relevant frame left out
+    /// ([`viper_metrics::recall_at_k`]).
+    pub recall: Vec<f64>,
     /// Mean cosine similarity over pairs of distinct test frames: near 1 when the model maps
     /// every image to the same descriptor (collapse).
     pub mean_cosine: f64,
@@ -132,7 +139,15 @@ pub fn evaluate_one(
     let r100p = r100p_per_query(sim, rel)
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("R@100P on {}", set.env))?;
-    Ok(EnvScore { r100p, mean_cosine })
+    let recall = recall_at_k(sim, rel, &RECALL_KS)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("recall@N on {}", set.env))?
+        .recall;
+    Ok(EnvScore {
+        r100p,
+        recall,
+        mean_cosine,
+    })
 }
 
 /// One row of the evaluation matrix: the scores on every environment.

@@ -334,7 +334,8 @@ impl Trainer {
         self.sequence.names()
     }
 
-    /// R@100P on every environment; the mean pairwise cosines go to `progress.cosines`.
+    /// R@100P on every environment; the mean pairwise cosines go to `progress.cosines`, the
+    /// recall@N to `progress.recalls`.
     fn evaluate(&mut self, sets: &[eval::TestSet], label: &str) -> anyhow::Result<Vec<f64>> {
         let total: usize = sets.iter().map(|s| s.n).sum();
         let pb = bar(total as u64, label, &self.options);
@@ -343,6 +344,9 @@ impl Trainer {
         self.progress
             .cosines
             .push(scores.iter().map(|s| s.mean_cosine).collect());
+        self.progress
+            .recalls
+            .push(scores.iter().map(|s| s.recall.clone()).collect());
         Ok(scores.iter().map(|s| s.r100p).collect())
     }
 
@@ -734,6 +738,12 @@ impl Trainer {
             metrics,
             timings: self.progress.timings.clone(),
             mean_cosine: self.progress.cosines.clone(),
+            recall: crate::run::RecallEvaluation::from_rows(
+                &eval::RECALL_KS,
+                &self.progress.recalls,
+                self.progress.baseline.is_some(),
+                self.progress.rows.len(),
+            )?,
             wall_s: self.progress.wall_s + self.session_start.elapsed().as_secs_f64(),
             peak_rss_bytes: crate::run::peak_rss_bytes(),
             git_revision: crate::run::git_revision(),
