@@ -47,13 +47,13 @@ impl Regularization {
         Self { terms }
     }
 
-    /// Builds the terms of a method's `[[regularizer]]` entries (validated first).
+    /// Builds the terms of a method's `[[regularizers]]` entries (validated first).
     pub fn from_configs(configs: &[RegularizerConfig]) -> Result<Self> {
         let mut terms = Vec::with_capacity(configs.len());
         for (i, config) in configs.iter().enumerate() {
             config
                 .validate()
-                .with_context(|| format!("[[regularizer]] entry {}", i + 1))?;
+                .with_context(|| format!("[[regularizers]] entry {}", i + 1))?;
             terms.push(WeightedTerm {
                 weight: config.weight(),
                 term: config.build(),

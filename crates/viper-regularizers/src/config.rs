@@ -1,12 +1,13 @@
-//! Serde configuration of the terms, as written in a method's config file:
+//! Serde configuration of the terms, as written in a method's config file (its
+//! `[[regularizers]]` array of tables):
 //!
 //! ```toml
-//! [[regularizer]]
+//! [[regularizers]]
 //! kind = "rmas"
 //! weight = 100
 //! importance = "abs"      # or "squared" (alias: rmas_importance)
 //!
-//! [[regularizer]]
+//! [[regularizers]]
 //! kind = "pkd"
 //! weight = 2
 //! scale = "official"      # or "paper" (alias: pkd_scale)
@@ -24,7 +25,7 @@ use crate::mas::{ImportanceMode, OutputSensitivity};
 use crate::si::{Si, SiPath};
 use crate::term::Regularizer;
 
-/// One `[[regularizer]]` entry: the term and its parameters.
+/// One `[[regularizers]]` entry: the term and its parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum RegularizerConfig {

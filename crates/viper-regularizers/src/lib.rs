@@ -12,7 +12,7 @@
 //!
 //! Each term implements [`Regularizer`], a set of lifecycle hooks the trainer calls (begin/end of
 //! an environment, the forward-time loss of a step, after backward, after the optimizer step).
-//! A method is a list of (term, weight), [`Regularization`], built from the `[[regularizer]]`
+//! A method is a list of (term, weight), [`Regularization`], built from the `[[regularizers]]`
 //! entries of its config ([`RegularizerConfig`]); it is itself a [`Regularizer`]. Its state is
 //! saved with [`save_state`] and restored with [`load_state`] so a run resumes identically.
 //!
