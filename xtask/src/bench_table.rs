@@ -194,6 +194,7 @@ pub fn build_table(
         datasets: datasets.iter().map(|d| display_name(d)).collect(),
         metrics: metrics.iter().map(|m| m.to_string()).collect(),
         rows,
+        failed: Vec::new(),
     }
 }
 
@@ -288,14 +289,22 @@ pub fn run_table(
         }
         return Ok(build_table(title, &[], &args.datasets, &|_, _| Vec::new()));
     }
-    let results: Vec<Option<RunResult>> = if args.collect {
+    // Every cell's result, or why it failed: a failed cell is marked in the table, which is
+    // still printed and written; only then does the task fail.
+    let outcomes: Vec<Result<RunResult, String>> = if args.collect {
         cells
             .iter()
-            .map(|c| runner.finished(c).ok().flatten())
+            .map(|c| runner.finished(c).ok().flatten().ok_or_else(String::new))
             .collect()
     } else {
-        runner.run_all(&cells)?.into_iter().map(Some).collect()
+        runner.run_all(&cells)
     };
+    let failed_cells = outcomes
+        .iter()
+        .filter(|o| matches!(o, Err(reason) if !reason.is_empty()))
+        .count();
+    let results: Vec<Option<RunResult>> =
+        outcomes.iter().map(|o| o.as_ref().ok().cloned()).collect();
     let lookup = |r: usize, d: usize| -> Vec<RunResult> {
         let (_, agg, _, method) = rows[r];
         (0..args.seeds)
@@ -310,16 +319,86 @@ pub fn run_table(
             })
             .collect()
     };
-    let table = build_table(title, rows, &args.datasets, &lookup);
+    let mut table = build_table(title, rows, &args.datasets, &lookup);
+    table.failed = failed_runs(
+        rows,
+        &args.datasets,
+        args.seeds,
+        &|key| match &outcomes[index[key]] {
+            Err(reason) if !reason.is_empty() => Some(reason.clone()),
+            _ => None,
+        },
+    );
     let checks = claims(&table);
     println!("{}", markdown_report(&table, &checks));
     write_report(&table, &checks, stem)?;
+    if failed_cells > 0 {
+        bail!(
+            "{failed_cells} run(s) failed; the table above marks their cells (reasons in its \
+             footnotes); rerun the same command to retry only them"
+        );
+    }
     Ok(table)
+}
+
+/// A cell's key: dataset, method, aggregator, seed.
+type CellKey = (String, String, String, u64);
+
+/// The failed runs behind the table's cells, in row, dataset, seed order; `reason` gives a
+/// cell's failure by its key (dataset, method, aggregator, seed), `None` when it did not fail.
+fn failed_runs(
+    rows: &[(&str, &str, &str, &str)],
+    datasets: &[String],
+    seeds: u64,
+    reason: &dyn Fn(&CellKey) -> Option<String>,
+) -> Vec<crate::table::FailedRun> {
+    let mut out = Vec::new();
+    for (r, (_, agg, _, method)) in rows.iter().enumerate() {
+        for (d, dataset) in datasets.iter().enumerate() {
+            for seed in 0..seeds {
+                let key = (dataset.clone(), method.to_string(), agg.to_string(), seed);
+                if let Some(reason) = reason(&key) {
+                    out.push(crate::table::FailedRun {
+                        row: r,
+                        dataset: d,
+                        seed,
+                        reason,
+                    });
+                }
+            }
+        }
+    }
+    out
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_failed_cell_marks_every_row_that_shows_it_and_the_table_still_renders() {
+        // Table III shows VIPeR's one run in three blocks: its failure is a footnote in each.
+        let datasets = ["nordland".to_string()];
+        let failed = failed_runs(TABLE3, &datasets, 2, &|key| {
+            (key.1 == "viper" && key.3 == 1).then(|| "viper: error: boom".to_string())
+        });
+        let rows: Vec<usize> = failed.iter().map(|f| f.row).collect();
+        assert_eq!(rows, vec![4, 6, 10]);
+        assert!(failed.iter().all(|f| f.seed == 1 && f.dataset == 0));
+        let mut table = build_table("T", TABLE3, &datasets, &|_, _| Vec::new());
+        table.failed = failed;
+        let md = markdown_report(&table, &claims::table3(&table));
+        assert!(
+            md.contains("| Mining | Adaptive (VIPeR) | failed [1] |"),
+            "{md}"
+        );
+        assert!(
+            md.contains(
+                "- [3] Nordland, Distillation PKD (VIPeR), seed 1: failed: viper: error: boom"
+            ),
+            "{md}"
+        );
+    }
 
     #[test]
     fn a_missing_viper_bin_is_an_error_naming_it() {

@@ -118,7 +118,9 @@ pub fn ensure_worlds(viper: &Path, profile: &str) -> anyhow::Result<PathBuf> {
     );
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let status = Command::new(viper)
-        .args(["synth", "--profile", synth_profile, "--out"])
+        // --force: a cache folder left incomplete by an interrupted run gets only the missing
+        // datasets; the complete ones are kept.
+        .args(["synth", "--force", "--profile", synth_profile, "--out"])
         .arg(&dir)
         .status()
         .context("running viper synth")?;
@@ -351,9 +353,10 @@ impl Runner {
         Ok(cmd)
     }
 
-    /// Runs every cell without a finished result, `jobs` at a time, and returns all results
-    /// in the order of `cells`.
-    pub fn run_all(&self, cells: &[Cell]) -> anyhow::Result<Vec<RunResult>> {
+    /// Runs every cell without a finished result, `jobs` at a time, and returns each cell's
+    /// result or why it failed, in the order of `cells`. A failed cell never stops the others,
+    /// nor the table: the caller marks it and exits non-zero at the end.
+    pub fn run_all(&self, cells: &[Cell]) -> Vec<Result<RunResult, String>> {
         let todo: VecDeque<usize> = (0..cells.len())
             .filter(|&i| matches!(self.finished(&cells[i]), Ok(None) | Err(_)))
             .collect();
@@ -363,7 +366,7 @@ impl Runner {
         }
         let total = todo.len();
         let queue = Mutex::new(todo);
-        let failures = Mutex::new(Vec::<String>::new());
+        let failures = Mutex::new(Vec::<(usize, String)>::new());
         let done = std::sync::atomic::AtomicUsize::new(0);
         let start = Instant::now();
         std::thread::scope(|scope| {
@@ -381,29 +384,50 @@ impl Runner {
                             t0.elapsed().as_secs_f64(), start.elapsed().as_secs_f64()
                         ),
                         Err(e) => {
-                            let msg = format!("{} {} {} seed {}: {e:#}", cell.name, cell.method, cell.aggregator, cell.seed);
-                            eprintln!("[{n}/{total}] FAILED {msg}");
-                            failures.lock().expect("failure lock").push(msg);
+                            eprintln!(
+                                "[{n}/{total}] FAILED {} {} {} seed {}: {e:#}",
+                                cell.name, cell.method, cell.aggregator, cell.seed
+                            );
+                            failures.lock().expect("failure lock").push((i, format!("{e:#}")));
                         }
                     }
                 });
             }
         });
         let failures = failures.into_inner().expect("failure lock");
-        if !failures.is_empty() {
-            bail!(
-                "{} run(s) failed:\n  {}",
-                failures.len(),
-                failures.join("\n  ")
-            );
-        }
-        cells
-            .iter()
-            .map(|c| {
-                self.finished(c)?
-                    .with_context(|| format!("no result for {c:?}"))
+        (0..cells.len())
+            .map(|i| {
+                if let Some((_, reason)) = failures.iter().find(|(j, _)| *j == i) {
+                    return Err(reason.clone());
+                }
+                match self.finished(&cells[i]) {
+                    Ok(Some(r)) => Ok(r),
+                    Ok(None) => Err("no matching result.json".to_string()),
+                    Err(e) => Err(format!("{e:#}")),
+                }
             })
             .collect()
+    }
+
+    /// The results of [`Runner::run_all`] when every cell finished, else an error listing the
+    /// failed cells.
+    pub fn all_finished(
+        cells: &[Cell],
+        outcomes: Vec<Result<RunResult, String>>,
+    ) -> anyhow::Result<Vec<RunResult>> {
+        let failed: Vec<String> = (cells.iter().zip(&outcomes))
+            .filter_map(|(c, o)| {
+                let e = o.as_ref().err()?;
+                Some(format!(
+                    "{} {} {} seed {}: {e}",
+                    c.name, c.method, c.aggregator, c.seed
+                ))
+            })
+            .collect();
+        if !failed.is_empty() {
+            bail!("{} run(s) failed:\n  {}", failed.len(), failed.join("\n  "));
+        }
+        Ok(outcomes.into_iter().flatten().collect())
     }
 
     fn run_one(&self, cell: &Cell) -> anyhow::Result<RunResult> {
@@ -477,6 +501,51 @@ mod tests {
         assert_eq!(hash(&cpu), hash(&worlds_dir("paper")));
         assert_ne!(hash(&cpu), hash(&quick));
         assert_eq!(hash(&cpu).len(), 8);
+    }
+
+    #[test]
+    #[cfg(unix)]
+    fn run_all_reports_every_failed_cell_instead_of_stopping() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let fake = dir.path().join("viper");
+        std::fs::write(
+            &fake,
+            "#!/bin/sh\necho 'viper: error: disk full' >&2\nexit 2\n",
+        )
+        .unwrap();
+        std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
+        // A profile file of its own keeps the (empty) run folders apart from real ones.
+        let profile = dir.path().join("xtask-test-failing-cells.toml");
+        std::fs::write(
+            &profile,
+            include_str!("../../crates/viper-models/profiles/quick.toml"),
+        )
+        .unwrap();
+        let runner = Runner {
+            viper: fake,
+            data_root: dir.path().into(),
+            profile: profile.display().to_string(),
+            jobs: 2,
+        };
+        let cell = |seed| Cell {
+            name: "nordland".into(),
+            dataset: "nordland".into(),
+            method: "finetune".into(),
+            aggregator: "gem".into(),
+            seed,
+            more_datasets: Vec::new(),
+            init: None,
+        };
+        let outcomes = runner.run_all(&[cell(0), cell(1), cell(2)]);
+        assert_eq!(outcomes.len(), 3);
+        for o in &outcomes {
+            assert_eq!(
+                o.as_ref().err().map(String::as_str),
+                Some("viper: error: disk full")
+            );
+        }
+        let _ = std::fs::remove_dir_all(output_dir().join("runs").join("xtask-test-failing-cells"));
     }
 
     #[test]

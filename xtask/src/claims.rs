@@ -141,6 +141,7 @@ fn paper_table(rows: Vec<Row>, metrics: &[&str]) -> Table {
         datasets: DATASETS.iter().map(|d| d.to_string()).collect(),
         metrics: metrics.iter().map(|m| m.to_string()).collect(),
         rows,
+        failed: Vec::new(),
     }
 }
 
@@ -374,6 +375,7 @@ mod tests {
                     cells: vec![None; 9],
                 })
                 .collect(),
+            failed: Vec::new(),
         }
     }
 

@@ -304,7 +304,10 @@ pub fn run(args: CrossArgs) -> anyhow::Result<Table> {
                 .map(|c| runner.finished(c).ok().flatten())
                 .collect()
         } else {
-            runner.run_all(&cells)?.into_iter().map(Some).collect()
+            Runner::all_finished(&cells, runner.run_all(&cells))?
+                .into_iter()
+                .map(Some)
+                .collect()
         };
         for (i, result) in ids.into_iter().zip(done) {
             results[i] = result;
@@ -419,6 +422,7 @@ fn render(
                     .collect(),
             })
             .collect(),
+        failed: Vec::new(),
     }
 }
 

@@ -5,6 +5,9 @@
 //! runner-up by more than their pooled std, the second underlined only where it beats the third
 //! likewise. One seed has no std, so it is never marked; nor is a tie at display precision or
 //! a cell with nothing to beat.
+//!
+//! A run that failed does not cost the table: its cells show the seeds that finished, or
+//! `failed`, with a numbered footnote giving the reason ([`Table::failed`]).
 
 use serde::Serialize;
 
@@ -95,6 +98,22 @@ pub struct Table {
     pub metrics: Vec<String>,
     /// Rows in display order.
     pub rows: Vec<Row>,
+    /// Runs that failed, in footnote order (absent from the JSON when none did).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub failed: Vec<FailedRun>,
+}
+
+/// One failed run of a table cell: its cells are marked and the reason is a footnote.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FailedRun {
+    /// Row index.
+    pub row: usize,
+    /// Dataset (column group) index.
+    pub dataset: usize,
+    /// Seed of the run.
+    pub seed: u64,
+    /// Why it failed (the run's error line).
+    pub reason: String,
 }
 
 /// How a cell is marked.
@@ -133,6 +152,43 @@ fn marks(table: &Table) -> Vec<Vec<Option<Mark>>> {
 }
 
 impl Table {
+    /// Footnote numbers (1-based) of the failed runs behind row `r`'s cell in column `c`.
+    fn notes(&self, r: usize, c: usize) -> Vec<usize> {
+        let d = c / self.metrics.len().max(1);
+        (self.failed.iter().enumerate())
+            .filter(|(_, f)| f.row == r && f.dataset == d)
+            .map(|(i, _)| i + 1)
+            .collect()
+    }
+
+    /// The footnote tag of a cell: ` [1]`, ` [1,2]`, or nothing.
+    fn note_tag(&self, r: usize, c: usize) -> String {
+        let n = self.notes(r, c);
+        if n.is_empty() {
+            return String::new();
+        }
+        let n: Vec<String> = n.iter().map(|i| i.to_string()).collect();
+        format!(" [{}]", n.join(","))
+    }
+
+    /// One line per failed run: `[k] Dataset, group method, seed s: reason`.
+    pub fn failure_notes(&self) -> Vec<String> {
+        (self.failed.iter().enumerate())
+            .map(|(i, f)| {
+                let row = &self.rows[f.row];
+                let dataset = self.datasets.get(f.dataset).map_or("?", |d| d.as_str());
+                format!(
+                    "[{}] {dataset}, {} {}, seed {}: failed: {}",
+                    i + 1,
+                    row.group,
+                    row.label,
+                    f.seed,
+                    f.reason
+                )
+            })
+            .collect()
+    }
+
     /// The rule for bold, with the seed count (`None` for a table without values).
     pub fn bold_note(&self) -> Option<String> {
         let seeds = (self.rows.iter())
@@ -168,13 +224,15 @@ impl Table {
             s += "---:|";
         }
         s.push('\n');
-        for (row, mark) in self.rows.iter().zip(&marks) {
+        for (r, (row, mark)) in self.rows.iter().zip(&marks).enumerate() {
             s += &format!("| {} | {} |", row.group, row.label);
-            for (cell, m) in row.cells.iter().zip(mark) {
+            for (c, (cell, m)) in row.cells.iter().zip(mark).enumerate() {
+                let tag = self.note_tag(r, c);
                 match cell {
+                    None if !tag.is_empty() => s += &format!(" failed{tag} |"),
                     None => s += " — |",
-                    Some(v) if *m == Some(Mark::Best) => s += &format!(" **{}** |", v.text()),
-                    Some(v) => s += &format!(" {} |", v.text()),
+                    Some(v) if *m == Some(Mark::Best) => s += &format!(" **{}**{tag} |", v.text()),
+                    Some(v) => s += &format!(" {}{tag} |", v.text()),
                 }
             }
             s.push('\n');
@@ -182,6 +240,16 @@ impl Table {
         // The blank line ends the table: GitHub would read a line right under it as a row.
         if let Some(note) = self.bold_note() {
             s += &format!("\n{note}\n");
+        }
+        let failures = self.failure_notes();
+        if !failures.is_empty() {
+            s += &format!(
+                "\nFailed runs ({}; their cells show the seeds that finished, or `failed`):\n\n",
+                failures.len()
+            );
+            for f in &failures {
+                s += &format!("- {f}\n");
+            }
         }
         s
     }
@@ -212,7 +280,7 @@ impl Table {
         }
         s += " \\\\\n\\midrule\n";
         let mut previous_group: Option<&str> = None;
-        for (row, mark) in self.rows.iter().zip(&marks) {
+        for (r, (row, mark)) in self.rows.iter().zip(&marks).enumerate() {
             if previous_group.is_some_and(|g| g != row.group) {
                 s += "\\midrule\n";
             }
@@ -222,13 +290,23 @@ impl Table {
                 latex_escape(&row.group),
                 latex_escape(&row.label)
             );
-            for (cell, m) in row.cells.iter().zip(mark) {
+            for (c, (cell, m)) in row.cells.iter().zip(mark).enumerate() {
+                let notes: Vec<String> = self.notes(r, c).iter().map(|i| i.to_string()).collect();
+                let tag = if notes.is_empty() {
+                    String::new()
+                } else {
+                    format!("\\textsuperscript{{{}}}", notes.join(","))
+                };
                 s += &match (cell, m) {
+                    (None, _) if !tag.is_empty() => format!(" & failed{tag}"),
                     (None, _) => " & --".to_string(),
                     (Some(v), Some(Mark::Best)) => format!(" & \\textbf{{{}}}", v.latex()),
                     (Some(v), Some(Mark::Second)) => format!(" & \\underline{{{}}}", v.latex()),
                     (Some(v), _) => format!(" & {}", v.latex()),
                 };
+                if cell.is_some() {
+                    s += &tag;
+                }
             }
             s += " \\\\\n";
         }
@@ -239,26 +317,34 @@ impl Table {
                  more than their pooled std.\n"
             );
         }
+        for f in self.failure_notes() {
+            s += &format!("% {f}\n");
+        }
         s
     }
 
-    /// CSV: one line per (row, dataset, metric) with mean, std and seed count.
+    /// CSV: one line per (row, dataset, metric) with mean, std, seed count and the count of
+    /// failed runs (their reasons are in the markdown, LaTeX and JSON).
     pub fn csv(&self) -> String {
-        let mut s = String::from("group,method,dataset,metric,mean,std,seeds\n");
-        for row in &self.rows {
+        let mut s = String::from("group,method,dataset,metric,mean,std,seeds,failed\n");
+        for (r, row) in self.rows.iter().enumerate() {
             for (d, dataset) in self.datasets.iter().enumerate() {
                 for (m, metric) in self.metrics.iter().enumerate() {
-                    let cell = row.cells.get(d * self.metrics.len() + m).copied().flatten();
+                    let c = d * self.metrics.len() + m;
+                    let cell = row.cells.get(c).copied().flatten();
+                    let failed = self.notes(r, c).len();
                     match cell {
                         Some(v) => {
                             s += &format!(
-                                "{},{},{},{},{:.6},{:.6},{}\n",
+                                "{},{},{},{},{:.6},{:.6},{},{failed}\n",
                                 row.group, row.label, dataset, metric, v.mean, v.std, v.n
                             )
                         }
                         None => {
-                            s +=
-                                &format!("{},{},{},{},,,0\n", row.group, row.label, dataset, metric)
+                            s += &format!(
+                                "{},{},{},{},,,0,{failed}\n",
+                                row.group, row.label, dataset, metric
+                            )
                         }
                     }
                 }
@@ -314,6 +400,7 @@ mod tests {
                     vec![seeds(0.4, 0.01), seeds(-0.3, 0.01)],
                 ),
             ],
+            failed: Vec::new(),
         }
     }
 
@@ -457,8 +544,55 @@ mod tests {
         t.rows[1].cells[0] = one(0.7);
         let csv = t.csv();
         assert_eq!(csv.lines().count(), 1 + 4 * 2);
-        assert!(csv.contains("GeM,VIPeR,Nordland,AP,0.700000,0.000000,1\n"));
-        assert!(csv.contains("GeM,AirLoop,Nordland,BWT,,,0\n"));
+        assert!(csv.contains("GeM,VIPeR,Nordland,AP,0.700000,0.000000,1,0\n"));
+        assert!(csv.contains("GeM,AirLoop,Nordland,BWT,,,0,0\n"));
+    }
+
+    #[test]
+    fn a_failed_run_is_marked_in_every_format_with_its_reason_in_a_footnote() {
+        let mut t = sample();
+        // AirLoop's only run failed (no values); VIPeR lost one seed of three.
+        t.rows[2].cells = vec![None, None];
+        t.failed = vec![
+            FailedRun {
+                row: 2,
+                dataset: 0,
+                seed: 0,
+                reason: "viper: error: out of memory".into(),
+            },
+            FailedRun {
+                row: 1,
+                dataset: 0,
+                seed: 2,
+                reason: "killed".into(),
+            },
+        ];
+        let md = t.markdown();
+        assert!(
+            md.contains("| GeM | AirLoop | failed [1] | failed [1] |"),
+            "{md}"
+        );
+        assert!(md.contains("0.700 ± 0.010** [2] |"), "{md}");
+        assert!(
+            md.contains("- [1] Nordland, GeM AirLoop, seed 0: failed: viper: error: out of memory"),
+            "{md}"
+        );
+        assert!(
+            md.contains("- [2] Nordland, GeM VIPeR, seed 2: failed: killed"),
+            "{md}"
+        );
+        let tex = t.latex();
+        assert!(tex.contains(" & failed\\textsuperscript{1}"), "{tex}");
+        assert!(tex.contains("% [1] Nordland, GeM AirLoop"), "{tex}");
+        let csv = t.csv();
+        assert!(csv.contains("GeM,AirLoop,Nordland,AP,,,0,1\n"), "{csv}");
+        let json = serde_json::to_value(&t).unwrap();
+        assert_eq!(json["failed"][0]["reason"], "viper: error: out of memory");
+        // Without failures the JSON has no `failed` key (older readers see the same file).
+        assert!(serde_json::to_value(sample())
+            .unwrap()
+            .get("failed")
+            .is_none());
     }
 
     #[test]

@@ -125,9 +125,21 @@ impl Dataset {
     /// Opens `root/<spec subdir>` (`root` is the folder holding `robotcar/`, `nordland/`,
     /// `tartanair/`) and discovers every environment of the spec, in the spec's order.
     pub fn open(root: impl AsRef<Path>, spec: DatasetSpec) -> Result<Self> {
+        Self::open_splits(root, spec, &[Split::Train, Split::Test])
+    }
+
+    /// [`Dataset::open`] requiring only the folders of `splits`, where a format keeps its
+    /// splits in folders of their own (RobotCar's `train/` and `test/`): a tree with only the
+    /// test traversals serves evaluation. Nordland and TartanAir keep both splits in the same
+    /// folders and open as with [`Dataset::open`].
+    pub fn open_splits(
+        root: impl AsRef<Path>,
+        spec: DatasetSpec,
+        splits: &[Split],
+    ) -> Result<Self> {
         let root = root.as_ref().join(spec.subdir());
         let environments = match spec.format {
-            Format::Robotcar => crate::robotcar::load(&root, &spec)?,
+            Format::Robotcar => crate::robotcar::load_splits(&root, &spec, splits)?,
             Format::Nordland => crate::nordland::load(&root, &spec)?,
             Format::Tartanair => crate::tartanair::load(&root, &spec)?,
         };

@@ -284,10 +284,17 @@ fn is_traversal_name(name: &str) -> bool {
 
 /// Discovers the traversals of both splits under `root` (the `robotcar/` folder).
 pub fn load(root: &Path, spec: &DatasetSpec) -> Result<Vec<Environment>> {
+    load_splits(root, spec, &[Split::Train, Split::Test])
+}
+
+/// Discovers the traversals of `splits` only: `root/train/` is not required to evaluate on
+/// `root/test/` (a user who downloaded only the test traversals; AirLoop too reads only the
+/// split it is asked for). The other split's sequences stay empty.
+pub fn load_splits(root: &Path, spec: &DatasetSpec, splits: &[Split]) -> Result<Vec<Environment>> {
     let options = spec.robotcar();
     require_dir(root, "RobotCar root")?;
     let mut envs: Vec<Environment> = spec.environments.iter().map(Environment::new).collect();
-    for split in [Split::Train, Split::Test] {
+    for &split in splits {
         let split_dir = root.join(split.as_str());
         require_dir(
             &split_dir,

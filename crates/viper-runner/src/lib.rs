@@ -5,16 +5,20 @@
 //! * [`pretrain`]: `viper pretrain`, place classification on a procedural corpus (small profiles).
 //! * [`optim`]: SGD with momentum, PyTorch semantics (candle-nn's SGD has no momentum).
 //! * [`retrieval`]: a finished run's final model, top-1 retrieval on a test set (Fig. 3).
+//! * [`provenance`]: the build revision, machine and input hashes recorded in `result.json`.
 //! * [`run`]: run identity and hash, run directory layout, `result.json` schema.
 //! * [`atomic`]: atomic file writes for results and checkpoints.
+//! * [`lock`]: exclusive advisory locks on run folders and other single-writer folders.
 //! * [`npy`]: 2-D float `.npy` matrices (descriptors, similarity, relevance) with clear errors.
 #![warn(missing_docs)]
 
 pub mod atomic;
+pub mod lock;
 pub mod method;
 pub mod npy;
 pub mod optim;
 pub mod pretrain;
+pub mod provenance;
 pub mod retrieval;
 pub mod run;
 pub mod trainer;

@@ -4,6 +4,8 @@
 //! ```text
 //! RUN_DIR/
 //!   spec.json            the RunSpec (written first; `--resume` reads it)
+//!   inputs.json          the input files of the run with their SHA-256 (provenance)
+//!   .viper.lock          the lock held by the process running it (crate::lock)
 //!   result.json          written once, at the end (atomically)
 //!   progress.json        evaluation rows and timings so far (atomically, after each environment)
 //!   train.log            one line per event (append-only)
@@ -211,10 +213,14 @@ pub struct RunResult {
     pub wall_s: f64,
     /// Peak resident memory (VmHWM) in bytes of the last session, when the OS reports it.
     pub peak_rss_bytes: Option<u64>,
-    /// `git rev-parse HEAD` of the source tree when known.
+    /// The revision (`git rev-parse HEAD`) of the source the `viper` binary was built from, when
+    /// known (embedded at build time; `provenance` adds the dirty flag).
     pub git_revision: Option<String>,
     /// `viper` version.
     pub version: String,
+    /// Build, machine and input files of the run (absent from results of older versions).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub provenance: Option<crate::provenance::Provenance>,
 }
 
 /// The environments of one dataset inside a multi-dataset run: `start..start + len`.
@@ -272,6 +278,10 @@ impl RunDir {
     pub fn progress(&self) -> PathBuf {
         self.root.join("progress.json")
     }
+    /// `inputs.json`: the input files with their SHA-256 at the run's start.
+    pub fn inputs(&self) -> PathBuf {
+        self.root.join("inputs.json")
+    }
     /// `train.log`.
     pub fn log(&self) -> PathBuf {
         self.root.join("train.log")
@@ -323,7 +333,9 @@ fn parse_vm_hwm(status: &str) -> Option<u64> {
     }
 }
 
-/// `git rev-parse HEAD` in the current directory, if git and a repository are there.
+/// `git rev-parse HEAD` in the current directory, if git and a repository are there (the
+/// source tree a tool runs in; a run records the revision its binary was built from instead,
+/// [`crate::provenance::build_revision`]).
 pub fn git_revision() -> Option<String> {
     let out = std::process::Command::new("git")
         .args(["rev-parse", "HEAD"])

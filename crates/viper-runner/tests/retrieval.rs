@@ -59,6 +59,8 @@ fn fixture() -> &'static Fixture {
             device: Default::default(),
             cache_dir: Some(dir.path().join("cache")),
             stop_after_steps: None,
+            method_file: None,
+            progress_every_s: None,
         };
         let result = train(spec, &run, options).unwrap();
         Fixture {

@@ -120,14 +120,25 @@ impl Selection {
 }
 
 /// Renders and writes the selected datasets under `out` (`out/robotcar`, `out/nordland`,
-/// `out/tartanair`), replacing any previous tree of the same name only once the new one is
-/// complete. `progress` shows a bar on stderr.
+/// `out/tartanair`), each staged under a temporary name and renamed into place once complete.
+/// A target that already holds anything is refused before any rendering: a tree this call did
+/// not write is never replaced or deleted. `progress` shows a bar on stderr.
 pub fn generate(
     out: &Path,
     cfg: &SynthConfig,
     which: Selection,
     progress: bool,
 ) -> Result<Vec<DatasetReport>> {
+    // Every target is checked before anything is rendered: a refusal costs nothing.
+    for (on, name) in [
+        (which.robotcar, "robotcar"),
+        (which.nordland, "nordland"),
+        (which.tartanair, "tartanair"),
+    ] {
+        if on {
+            writers::refuse_non_empty(&out.join(name))?;
+        }
+    }
     let mut reports = Vec::new();
     if which.robotcar {
         let t = Instant::now();

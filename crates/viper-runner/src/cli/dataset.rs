@@ -1,5 +1,7 @@
-//! `viper dataset info` and `viper dataset relevance`: inspect a dataset tree through the
-//! loaders of viper-datasets and export the raw relevance matrix of one environment.
+//! `viper dataset info`, `viper dataset check` and `viper dataset relevance`: inspect a dataset
+//! tree through the loaders of viper-datasets, read every file of it once (every frame decoded,
+//! every pose and depth file read; each bad file reported by name), and export the raw relevance
+//! matrix of one environment.
 //!
 //! `--dataset` is a built-in spec (`robotcar`, `nordland`, `tartanair`) or a spec file (`.toml` /
 //! `.json`); `--root` is the folder that holds `robotcar/`, `nordland/` and `tartanair/`.
@@ -23,6 +25,10 @@ pub struct DatasetArgs {
 enum DatasetCommand {
     /// Print environments, sequences and frame counts per split.
     Info(InfoArgs),
+    /// Decode every frame and read every pose/depth file, reporting every bad file by name
+    /// (in parallel; exit status 2 when any is bad). Run it once after a download: a bad file
+    /// found by `viper train` costs the hours of training before it.
+    Check(CheckArgs),
     /// Write the raw relevance matrix (float32 N×N .npy, row = query) of one environment.
     Relevance(RelevanceArgs),
 }
@@ -38,6 +44,16 @@ struct InfoArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Args)]
+struct CheckArgs {
+    /// Built-in spec name (robotcar, nordland, tartanair) or a path to a spec file.
+    #[arg(long)]
+    dataset: String,
+    /// Folder holding robotcar/, nordland/, tartanair/.
+    #[arg(long)]
+    root: PathBuf,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -106,14 +122,77 @@ struct DatasetInfo {
 pub fn run(args: DatasetArgs) -> anyhow::Result<()> {
     match args.command {
         DatasetCommand::Info(a) => info(a),
+        DatasetCommand::Check(a) => check(a),
         DatasetCommand::Relevance(a) => relevance(a),
     }
 }
 
 fn open(dataset: &str, root: &Path) -> anyhow::Result<Dataset> {
+    open_splits(dataset, root, &[Split::Train, Split::Test])
+}
+
+/// Opens requiring only the folders of `splits` (RobotCar keeps each split in its own folder).
+fn open_splits(dataset: &str, root: &Path, splits: &[Split]) -> anyhow::Result<Dataset> {
     let spec = DatasetSpec::resolve(dataset)?;
     let name = spec.name.clone();
-    Dataset::open(root, spec).with_context(|| format!("cannot open dataset {name}"))
+    Dataset::open_splits(root, spec, splits).with_context(|| format!("cannot open dataset {name}"))
+}
+
+fn check(args: CheckArgs) -> anyhow::Result<()> {
+    use rayon::prelude::*;
+    let ds = open(&args.dataset, &args.root)?;
+    let size = ds.spec().image_size;
+    let mut frames: Vec<(&str, &Frame)> = Vec::new();
+    for env in ds.environments() {
+        for split in [Split::Train, Split::Test] {
+            for sequence in env.sequences(split) {
+                frames.extend(sequence.frames.iter().map(|f| (env.name.as_str(), f)));
+            }
+        }
+    }
+    let bar = progress(frames.len(), "check");
+    let mut bad: Vec<(PathBuf, String)> = frames
+        .par_iter()
+        .flat_map_iter(|(env, frame)| {
+            let mut errors = Vec::new();
+            if let Err(e) = ds.load_image(frame, size) {
+                errors.push((frame.image.clone(), e.to_string()));
+            }
+            // TartanAir: the depth .npy and pose of the frame (RobotCar's INS and Nordland's
+            // frame numbers were read when the tree was opened).
+            if let Err(e) = ds.geometry(env, frame) {
+                errors.push((frame.image.clone(), e.to_string()));
+            }
+            bar.inc(1);
+            errors
+        })
+        .collect();
+    bar.finish_and_clear();
+    bad.sort();
+    bad.dedup();
+    for (image, error) in &bad {
+        let shown = image.display().to_string();
+        if error.contains(&shown) {
+            eprintln!("bad: {error}");
+        } else {
+            eprintln!("bad: {shown}: {error}");
+        }
+    }
+    let name = &ds.spec().name;
+    println!(
+        "{name}: {} frames in {} environments checked, {} bad",
+        frames.len(),
+        ds.environments().len(),
+        bad.len()
+    );
+    if !bad.is_empty() {
+        anyhow::bail!(
+            "{} bad file(s) in {name} under {} (each listed above)",
+            bad.len(),
+            ds.root().display()
+        );
+    }
+    Ok(())
 }
 
 fn split_info(
@@ -208,7 +287,14 @@ fn progress(len: usize, what: &str) -> ProgressBar {
 }
 
 fn relevance(args: RelevanceArgs) -> anyhow::Result<()> {
-    let ds = open(&args.dataset, &args.root)?;
+    // Only the split asked for must be there: a tree with only the test traversals serves
+    // `--split test`.
+    let splits: &[Split] = match args.split {
+        SplitArg::Train => &[Split::Train],
+        SplitArg::Test => &[Split::Test],
+        SplitArg::All => &[Split::Train, Split::Test],
+    };
+    let ds = open_splits(&args.dataset, &args.root, splits)?;
     let frames: Vec<&Frame> = match args.split {
         SplitArg::Train => ds.frames(Split::Train, &args.env)?,
         SplitArg::Test => ds.frames(Split::Test, &args.env)?,

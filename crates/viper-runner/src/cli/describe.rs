@@ -125,10 +125,33 @@ fn progress(len: usize, what: &str) -> ProgressBar {
     bar
 }
 
+/// Fails unless the folder `path` is to be written in exists (nothing is created: a typo in the
+/// folder name should not make a new tree).
+fn require_parent(option: &str, path: &Path) -> anyhow::Result<()> {
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    if !dir.is_dir() {
+        bail!(
+            "{option} {}: the folder {} does not exist (nothing was computed)",
+            path.display(),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
 /// Run `viper describe`.
 pub fn run(args: DescribeArgs) -> anyhow::Result<()> {
     if args.batch == 0 {
         bail!("--batch must be at least 1");
+    }
+    // Before any descriptor is computed: an output that cannot be written fails at once.
+    for (option, path) in
+        std::iter::once(("--out", &args.out)).chain(args.list.iter().map(|l| ("--list", l)))
+    {
+        require_parent(option, path)?;
     }
     let model = build_model(&args.profile, &args.aggregator, 0)?;
     model.load(&args.weights)?;

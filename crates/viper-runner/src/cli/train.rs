@@ -8,8 +8,12 @@
 //! viper train --dataset tartanair --dataset nordland --dataset robotcar --root DATA ... --out RUN
 //! viper train --resume RUN
 //! ```
+//!
+//! The same command again on a folder holding the same run (same spec hash) continues it: that
+//! is what a requeued cluster job does (docs/cluster.md). Every path recorded in `spec.json` is
+//! absolute, so `--resume` works from any folder.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use clap::Args;
@@ -37,7 +41,7 @@ pub struct TrainArgs {
     /// Model profile: quick, cpu, paper, or a profile .toml file.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
-    /// Run directory (created; must not hold a run yet).
+    /// Run directory (created; one holding the same run is continued, another run is refused).
     #[arg(long, required_unless_present = "resume")]
     pub out: Option<PathBuf>,
     /// Seed of every random choice.
@@ -56,9 +60,13 @@ pub struct TrainArgs {
     /// Continue the run in this directory from its last checkpoint.
     #[arg(long, conflicts_with_all = ["dataset", "root", "method", "out", "init"])]
     pub resume: Option<PathBuf>,
-    /// No progress bars.
+    /// No progress bars (nor progress lines off a terminal).
     #[arg(long)]
     pub quiet: bool,
+    /// Off a terminal (stderr sent to a file, as in cluster jobs) print a plain progress line
+    /// (environment, step, loss, images/s, ETA) at most every this many seconds.
+    #[arg(long, default_value_t = 60.0)]
+    pub progress_every: f64,
     /// Where to train: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: trainer::ComputeDevice,
@@ -74,6 +82,13 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         device: args.device,
         cache_dir: args.cache_dir.clone(),
         stop_after_steps: args.stop_after_steps,
+        progress_every_s: Some(args.progress_every.max(0.0)),
+        method_file: args
+            .method
+            .as_deref()
+            .filter(|m| m.ends_with(".toml"))
+            .map(Path::new)
+            .and_then(|p| std::fs::canonicalize(p).ok()),
     };
     let (result, dir) = if let Some(dir) = &args.resume {
         (trainer::resume(dir, options), dir.clone())
@@ -86,13 +101,17 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             .next()
             .context("--dataset is required without --resume")?;
         let method = method::resolve(&method)?;
-        let init = args.init.as_deref().map(InitWeights::of).transpose()?;
+        let init = args
+            .init
+            .as_deref()
+            .map(|p| absolute(p, "--init").and_then(|p| InitWeights::of(&p)))
+            .transpose()?;
         let mut spec = RunSpec {
             dataset: first.dataset,
             root: first.root,
             method,
             aggregator: args.aggregator,
-            profile: args.profile,
+            profile: absolute_spec_file(&args.profile, false),
             seed: args.seed,
             checkpoint_every: args.checkpoint_every,
             more_datasets: sources.collect(),
@@ -139,14 +158,36 @@ fn dataset_sources(datasets: &[String], roots: &[PathBuf]) -> anyhow::Result<Vec
             datasets.len()
         );
     }
-    Ok(datasets
+    datasets
         .iter()
         .enumerate()
-        .map(|(i, d)| DatasetSource {
-            dataset: d.clone(),
-            root: roots[if roots.len() == 1 { 0 } else { i }].clone(),
+        .map(|(i, d)| {
+            let root = &roots[if roots.len() == 1 { 0 } else { i }];
+            Ok(DatasetSource {
+                dataset: absolute_spec_file(d, viper_datasets::DatasetSpec::builtin(d).is_some()),
+                root: absolute(root, "--root")?,
+            })
         })
-        .collect())
+        .collect()
+}
+
+/// `path` made absolute (symbolic links resolved), or an error naming the option when it does
+/// not exist: spec.json records absolute paths, so `--resume` from another folder finds them.
+fn absolute(path: &Path, option: &str) -> anyhow::Result<PathBuf> {
+    std::fs::canonicalize(path)
+        .with_context(|| format!("{option} {}: cannot be found", path.display()))
+}
+
+/// A `--dataset` / `--profile` argument that names a spec file, made absolute; a built-in name
+/// (or anything that is not an existing file) is kept as given. The run hash uses the resolved
+/// contents, so this never changes it.
+fn absolute_spec_file(arg: &str, builtin: bool) -> String {
+    let path = Path::new(arg);
+    let looks_like_a_path = path.components().count() > 1 || path.extension().is_some();
+    if builtin || !looks_like_a_path || !path.is_file() {
+        return arg.to_string();
+    }
+    std::fs::canonicalize(path).map_or_else(|_| arg.to_string(), |p| p.display().to_string())
 }
 
 #[cfg(test)]
@@ -157,14 +198,30 @@ mod tests {
     fn roots_pair_with_datasets_one_for_all_or_one_each() {
         let d = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
         let r = |v: &[&str]| v.iter().map(PathBuf::from).collect::<Vec<_>>();
-        let one = dataset_sources(&d(&["a", "b"]), &r(&["/w"])).unwrap();
-        assert_eq!(one[1].root, PathBuf::from("/w"));
-        let each = dataset_sources(&d(&["a", "b"]), &r(&["/x", "/y"])).unwrap();
-        assert_eq!(
-            (each[0].root.to_str(), each[1].root.to_str()),
-            (Some("/x"), Some("/y"))
+        let tmp = tempfile::tempdir().unwrap();
+        let (w, x, y) = (
+            tmp.path().join("w"),
+            tmp.path().join("x"),
+            tmp.path().join("y"),
         );
+        for p in [&w, &x, &y] {
+            std::fs::create_dir(p).unwrap();
+        }
+        let (w, x, y) = (
+            w.canonicalize().unwrap(),
+            x.canonicalize().unwrap(),
+            y.canonicalize().unwrap(),
+        );
+        let one = dataset_sources(&d(&["a", "b"]), std::slice::from_ref(&w)).unwrap();
+        assert_eq!(one[1].root, w);
+        let each = dataset_sources(&d(&["a", "b"]), &[x.clone(), y.clone()]).unwrap();
+        assert_eq!((&each[0].root, &each[1].root), (&x, &y));
         assert_eq!(each[1].dataset, "b");
+        let err = dataset_sources(&d(&["a", "b"]), &r(&["/nonexistent-root-xyz"])).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("--root /nonexistent-root-xyz"),
+            "{err:#}"
+        );
         let err = dataset_sources(&d(&["a", "b", "c"]), &r(&["/x", "/y"])).unwrap_err();
         assert!(
             err.to_string().contains("2 --root for 3 --dataset"),

@@ -226,23 +226,71 @@ impl Trainer {
             rng: RngState::of(&self.rng),
         };
         crate::atomic::write_json(&t.join(STATE), &state)?;
-        let fresh = tmp.keep();
         let target = self.dir.checkpoint();
         let old = old_path(&target);
-        if old.exists() {
-            std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
-        }
+        // Until `keep`, `tmp` removes the new directory on every error path. A `checkpoint.old`
+        // without a `checkpoint` is the only good one (a crash between the renames): it stays
+        // until the new one is in place.
         if target.exists() {
+            if old.exists() {
+                std::fs::remove_dir_all(&old)
+                    .with_context(|| format!("removing {}", old.display()))?;
+            }
             std::fs::rename(&target, &old)
                 .with_context(|| format!("moving {} aside", target.display()))?;
         }
-        std::fs::rename(&fresh, &target)
-            .with_context(|| format!("renaming into {}", target.display()))?;
+        let fresh = tmp.keep();
+        if let Err(e) = std::fs::rename(&fresh, &target) {
+            // put the previous checkpoint back and drop the new one
+            let _ = std::fs::remove_dir_all(&fresh);
+            if old.exists() {
+                let _ = std::fs::rename(&old, &target);
+            }
+            return Err(e).with_context(|| format!("renaming into {}", target.display()));
+        }
         if old.exists() {
             std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
         }
         let progress_path = self.dir.progress();
         crate::atomic::write_json(&progress_path, &self.progress)?;
+        Ok(())
+    }
+
+    /// Removes what killed writers left in the run folder: `.checkpoint-*` directories (a
+    /// checkpoint being written), `.tmp*` files (an atomic write in progress) and a
+    /// `checkpoint.old/` made redundant by a complete `checkpoint/`. Only called while this
+    /// process holds the folder's lock, so none of them belongs to a live writer; each removal is
+    /// logged in `train.log`.
+    pub(crate) fn remove_stale_temp(&self) -> anyhow::Result<()> {
+        let root = self.dir.root();
+        let entries =
+            std::fs::read_dir(root).with_context(|| format!("reading {}", root.display()))?;
+        let mut stale = Vec::new();
+        for entry in entries {
+            let entry = entry.with_context(|| format!("reading {}", root.display()))?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with(".checkpoint-") || name.starts_with(".tmp") {
+                stale.push(entry.path());
+            }
+        }
+        let checkpoint = self.dir.checkpoint();
+        let old = old_path(&checkpoint);
+        if old.exists() && checkpoint.join(STATE).exists() {
+            stale.push(old);
+        }
+        stale.sort();
+        for path in stale {
+            if path.is_dir() {
+                std::fs::remove_dir_all(&path)
+            } else {
+                std::fs::remove_file(&path)
+            }
+            .with_context(|| format!("removing the stale {}", path.display()))?;
+            self.log(&format!(
+                "removed {}, left by an interrupted writer",
+                path.display()
+            ));
+        }
         Ok(())
     }
 

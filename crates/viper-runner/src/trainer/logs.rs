@@ -306,3 +306,76 @@ mod tests {
         );
     }
 }
+
+/// The losses of one environment's steps, for the line `train.log` gets when it ends.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LossSummary {
+    /// Steps logged.
+    pub steps: usize,
+    /// Total loss of the first step.
+    pub first: f64,
+    /// Mean total loss.
+    pub mean: f64,
+    /// Total loss of the last step.
+    pub last: f64,
+}
+
+/// Summarises the `steps.jsonl` lines of environment `env_index` (`None` when it has none).
+/// A resumed run's `steps.jsonl` is truncated to its checkpoint, so this covers every step of
+/// the environment exactly once.
+pub fn loss_summary(path: &Path, env_index: usize) -> anyhow::Result<Option<LossSummary>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let losses: Vec<f64> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["env_index"].as_u64() == Some(env_index as u64))
+        .filter_map(|v| v["total"].as_f64())
+        .collect();
+    let (Some(&first), Some(&last)) = (losses.first(), losses.last()) else {
+        return Ok(None);
+    };
+    Ok(Some(LossSummary {
+        steps: losses.len(),
+        first,
+        mean: losses.iter().sum::<f64>() / losses.len() as f64,
+        last,
+    }))
+}
+
+/// `1h02m`, `3m05s`, `12s`: a duration for progress lines.
+pub fn short_duration(seconds: f64) -> String {
+    let s = seconds.max(0.0).round() as u64;
+    match (s / 3600, (s / 60) % 60, s % 60) {
+        (0, 0, sec) => format!("{sec}s"),
+        (0, m, sec) => format!("{m}m{sec:02}s"),
+        (h, m, _) => format!("{h}h{m:02}m"),
+    }
+}
+
+#[cfg(test)]
+mod summary_tests {
+    use super::*;
+
+    #[test]
+    fn loss_summary_covers_one_environment() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("steps.jsonl");
+        std::fs::write(
+            &p,
+            "{\"env_index\":0,\"total\":1.0}\n{\"env_index\":1,\"total\":4.0}\n\
+             {\"env_index\":1,\"total\":2.0}\nnot json\n",
+        )
+        .unwrap();
+        let s = loss_summary(&p, 1).unwrap().unwrap();
+        assert_eq!((s.steps, s.first, s.mean, s.last), (2, 4.0, 3.0, 2.0));
+        assert_eq!(loss_summary(&p, 2).unwrap(), None);
+        assert_eq!(loss_summary(&dir.path().join("none"), 0).unwrap(), None);
+        assert_eq!(short_duration(12.4), "12s");
+        assert_eq!(short_duration(185.0), "3m05s");
+        assert_eq!(short_duration(3720.0), "1h02m");
+    }
+}

@@ -68,6 +68,12 @@ pub struct TrainOptions {
     pub cache_dir: Option<std::path::PathBuf>,
     /// Stop (as if killed) after this many optimizer steps: for tests of `--resume`.
     pub stop_after_steps: Option<u64>,
+    /// Off a terminal (stderr not a TTY), print a plain progress line at most this often, in
+    /// seconds (0: after every batch); `quiet` silences it. `None`: never.
+    pub progress_every_s: Option<f64>,
+    /// The method's config file, when it was given as one (hashed into the provenance; the spec
+    /// keeps the resolved config).
+    pub method_file: Option<std::path::PathBuf>,
 }
 
 /// The device a run trains on.
@@ -91,6 +97,15 @@ impl std::str::FromStr for ComputeDevice {
                 .and_then(|n| n.parse().ok())
                 .map(ComputeDevice::Cuda)
                 .ok_or_else(|| format!("unknown device {s:?}: expected cpu, cuda or cuda:N")),
+        }
+    }
+}
+
+impl std::fmt::Display for ComputeDevice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ComputeDevice::Cpu => write!(f, "cpu"),
+            ComputeDevice::Cuda(n) => write!(f, "cuda:{n}"),
         }
     }
 }
@@ -141,6 +156,12 @@ pub(crate) struct Trainer {
     pub(crate) progress: Progress,
     options: TrainOptions,
     session_start: Instant,
+    /// The input files and their hashes (`inputs.json`), for the provenance.
+    inputs: Vec<crate::provenance::InputFile>,
+    /// When the last plain progress line was printed (off a terminal).
+    last_progress_line: Instant,
+    /// Whether plain progress lines are printed (off a terminal, not quiet).
+    plain_progress: bool,
 }
 
 fn memory_of(config: &MemoryConfig) -> anyhow::Result<AnyMemory<FrameId>> {
@@ -316,6 +337,9 @@ impl Trainer {
             progress,
             options,
             session_start: Instant::now(),
+            inputs: Vec::new(),
+            last_progress_line: Instant::now(),
+            plain_progress: false,
         })
     }
 
@@ -605,8 +629,61 @@ impl Trainer {
         Ok(())
     }
 
-    /// Runs (or continues) the whole sequence and writes `result.json`.
+    /// Runs (or continues) the whole sequence and writes `result.json`; how it ended (the
+    /// error line of a failed run included) goes to `train.log`.
     fn run(&mut self) -> anyhow::Result<RunResult> {
+        use std::io::IsTerminal;
+        self.plain_progress = !self.options.quiet
+            && self.options.progress_every_s.is_some()
+            && !std::io::stderr().is_terminal();
+        let outcome = self.run_sequence();
+        match &outcome {
+            Ok(r) => self.log(&format!(
+                "finished: AP {:.4} in {:.1} s",
+                r.metrics.ap, r.wall_s
+            )),
+            Err(e) if e.is::<Stopped>() => self.log(&format!(
+                "stopped after step {} as requested",
+                self.progress.global_step
+            )),
+            Err(e) => self.log(&format!("error: {e:#}")),
+        }
+        outcome
+    }
+
+    /// A plain progress line on stderr (cluster logs), at most every `progress_every_s`.
+    fn progress_line(&mut self, name: &str, epochs: usize, batch: usize, total: usize) {
+        let every = self.options.progress_every_s.unwrap_or(f64::INFINITY);
+        if !self.plain_progress || self.last_progress_line.elapsed().as_secs_f64() < every {
+            return;
+        }
+        self.last_progress_line = Instant::now();
+        let c = &self.progress.current;
+        let batches = (c.steps + c.skipped).max(1) as f64;
+        let left = (total.saturating_sub(batch)
+            + epochs.saturating_sub(self.progress.epoch + 1) * total) as f64;
+        let eta = logs::short_duration(left * c.train_s / batches);
+        let rate = if c.train_s > 0.0 {
+            c.images as f64 / c.train_s
+        } else {
+            0.0
+        };
+        let loss = self
+            .progress
+            .last_loss
+            .map_or("-".to_string(), |l| format!("{l:.4}"));
+        eprintln!(
+            "viper: progress env {}/{} {name}, epoch {}/{epochs}, batch {batch}/{total}, step {}, \
+             loss {loss}, {rate:.1} images/s, environment ETA {eta}",
+            self.progress.env + 1,
+            self.sequence.len(),
+            self.progress.epoch + 1,
+            self.progress.global_step,
+        );
+    }
+
+    /// The sequence itself ([`Trainer::run`] logs how it ended).
+    fn run_sequence(&mut self) -> anyhow::Result<RunResult> {
         let cache = RelevanceCache::new(
             self.options
                 .cache_dir
@@ -643,6 +720,29 @@ impl Trainer {
             let t0 = Instant::now();
             self.end_environment(env)?;
             let row = self.evaluate(&sets, &format!("eval ({})", names[env]))?;
+            let c = &self.progress.current;
+            let summary = match logs::loss_summary(&self.dir.steps(), env)? {
+                Some(l) => format!(
+                    "{}: {} steps, loss first {:.4} mean {:.4} last {:.4}, {:.1} images/s, \
+                     {:.1} s training",
+                    names[env],
+                    l.steps,
+                    l.first,
+                    l.mean,
+                    l.last,
+                    if c.train_s > 0.0 {
+                        c.images as f64 / c.train_s
+                    } else {
+                        0.0
+                    },
+                    c.train_s
+                ),
+                None => format!("{}: no optimizer step", names[env]),
+            };
+            self.log(&summary);
+            if self.plain_progress {
+                eprintln!("viper: {summary}");
+            }
             self.log(&format!("after {}: {row:?}", names[env]));
             self.progress
                 .finish_environment(&names[env], row, t0.elapsed().as_secs_f64());
@@ -695,6 +795,7 @@ impl Trainer {
                 logs::append_line(&self.dir.steps(), &record)?;
             }
             self.progress.batch = k + 1;
+            self.progress_line(name, epochs, k + 1, total);
             pb.inc(1);
             if let Some(l) = self.progress.last_loss {
                 pb.set_message(format!("loss {l:.4}"));
@@ -736,8 +837,12 @@ impl Trainer {
             mean_cosine: self.progress.cosines.clone(),
             wall_s: self.progress.wall_s + self.session_start.elapsed().as_secs_f64(),
             peak_rss_bytes: crate::run::peak_rss_bytes(),
-            git_revision: crate::run::git_revision(),
+            git_revision: crate::provenance::build_revision(),
             version: env!("CARGO_PKG_VERSION").to_string(),
+            provenance: Some(crate::provenance::Provenance::current(
+                self.options.device.to_string(),
+                self.inputs.clone(),
+            )),
         })
     }
 }
@@ -757,25 +862,63 @@ fn load_init(model: &Model, init: &crate::run::InitWeights) -> anyhow::Result<()
         .with_context(|| format!("loading the initial model {}", init.path.display()))
 }
 
-/// Starts a new run in `dir` (which must not hold a run already) and trains it to the end.
+/// Starts the run of `spec` in `dir`, or continues it when `dir` already holds the same run.
+///
+/// Everything that can be wrong with the spec (profile, aggregator, dataset and root, initial
+/// model, method, device) fails before anything is written, so a typo never leaves a folder
+/// behind that the corrected command would refuse. The folder is then locked for the whole run
+/// ([`crate::lock::DirLock`]): a second process on it fails at once. A folder whose `spec.json`
+/// has the same hash is resumed from its last checkpoint (the same command again is what a
+/// requeued cluster job runs, docs/cluster.md), a different hash is refused with both hashes.
 pub fn train(spec: RunSpec, dir: &Path, options: TrainOptions) -> anyhow::Result<RunResult> {
     let run_dir = RunDir::new(dir);
+    let device = options.device.open()?;
+    let mut trainer = Trainer::new(spec, run_dir.clone(), options, device)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let _lock = crate::lock::DirLock::acquire(dir, "a run folder")?;
+    let hash = trainer.spec.hash();
     if run_dir.spec().exists() {
-        bail!(
-            "{} already holds a run; use `viper train --resume {}` or another --out",
-            dir.display(),
+        let held = run_dir.read_spec().with_context(|| {
+            format!(
+                "{} holds a spec.json that cannot be read; use another --out",
+                dir.display()
+            )
+        })?;
+        let held_hash = held.hash();
+        if held_hash != hash {
+            bail!(
+                "{} holds another run (spec.json hash {held_hash}; this command's spec hash \
+                 {hash}): use another --out, or `viper train --resume {}` to continue that run",
+                dir.display(),
+                dir.display()
+            );
+        }
+        if run_dir.result().exists() {
+            eprintln!(
+                "viper: {} already holds this run, finished (spec hash {hash}): its result",
+                dir.display()
+            );
+            return run_dir.read_result();
+        }
+        eprintln!(
+            "viper: {} holds this run (spec hash {hash}): resuming it from its last checkpoint",
             dir.display()
         );
+        if held != trainer.spec {
+            // Same hash: only the root or the checkpoint interval differ, and this command's
+            // (validated) paths are the ones to keep.
+            crate::atomic::write_json(&run_dir.spec(), &trainer.spec)?;
+        }
+        return trainer.continue_run();
     }
-    // before anything is written, so that a missing GPU leaves no half-made run behind
-    let device = options.device.open()?;
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    crate::atomic::write_json(&run_dir.spec(), &spec)?;
-    let mut trainer = Trainer::new(spec, run_dir, options, device)?;
+    crate::atomic::write_json(&run_dir.spec(), &trainer.spec)?;
+    trainer.inputs =
+        crate::provenance::spec_inputs(&trainer.spec, trainer.options.method_file.as_deref())?;
+    crate::atomic::write_json(&run_dir.inputs(), &trainer.inputs)?;
+    trainer.remove_stale_temp()?;
     trainer.log(&format!(
-        "start: method {} hash {}",
-        trainer.spec.method.name,
-        trainer.spec.hash()
+        "start: method {} hash {hash}",
+        trainer.spec.method.name
     ));
     trainer.run()
 }
@@ -789,12 +932,52 @@ pub fn resume(dir: &Path, options: TrainOptions) -> anyhow::Result<RunResult> {
             dir.display()
         )
     })?;
+    let _lock = crate::lock::DirLock::acquire(dir, "a run folder")?;
     if run_dir.result().exists() {
         return run_dir.read_result();
     }
     let device = options.device.open()?;
-    let mut trainer = Trainer::new(spec, run_dir, options, device)?;
-    trainer.load_checkpoint()?;
-    trainer.log(&format!("resume at {:?}", trainer.progress.position()));
-    trainer.run()
+    let trainer = Trainer::new(spec, run_dir, options, device)?;
+    trainer.continue_run()
+}
+
+impl Trainer {
+    /// The input files recorded when the run started (`inputs.json`; a run started by an older
+    /// version has none, and gets them from its spec now). A file that changed since is said on
+    /// stderr and in `train.log`: the result keeps the hash the run started with.
+    fn session_inputs(&self) -> anyhow::Result<Vec<crate::provenance::InputFile>> {
+        let path = self.dir.inputs();
+        if !path.exists() {
+            let inputs = crate::provenance::spec_inputs(&self.spec, None)?;
+            crate::atomic::write_json(&path, &inputs)?;
+            return Ok(inputs);
+        }
+        let inputs: Vec<crate::provenance::InputFile> = crate::run::read_json(&path)?;
+        for input in &inputs {
+            let now = crate::run::file_sha256(&input.path).unwrap_or_else(|_| "missing".into());
+            if now != input.sha256 {
+                let line = format!(
+                    "warning: {} {} changed since the run started (SHA-256 {now}, recorded {})",
+                    input.role,
+                    input.path.display(),
+                    input.sha256
+                );
+                eprintln!("viper: {line}");
+                self.log(&line);
+            }
+        }
+        Ok(inputs)
+    }
+
+    /// Restores the last checkpoint and trains to the end; the caller holds the folder's lock.
+    fn continue_run(mut self) -> anyhow::Result<RunResult> {
+        self.remove_stale_temp()?;
+        self.inputs = self.session_inputs()?;
+        if let Err(e) = self.load_checkpoint() {
+            self.log(&format!("error: {e:#}"));
+            return Err(e);
+        }
+        self.log(&format!("resume at {:?}", self.progress.position()));
+        self.run()
+    }
 }

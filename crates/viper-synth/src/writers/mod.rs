@@ -13,15 +13,35 @@ use anyhow::{Context, Result};
 use image::{ExtendedColorType, ImageEncoder};
 use indicatif::{ProgressBar, ProgressStyle};
 
+/// Prefix of the staging directory of `name` (`.nordland.partial-XXXXXX`), beside its target.
+fn staging_prefix(name: &str) -> String {
+    format!(".{name}.partial-")
+}
+
+/// Whether `dir` is absent or an empty directory: the only targets a staged tree may take.
+pub fn is_absent_or_empty(dir: &Path) -> Result<bool> {
+    match fs::read_dir(dir) {
+        Ok(mut entries) => Ok(entries.next().is_none()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(true),
+        Err(e) => Err(e).with_context(|| format!("cannot read {}", dir.display())),
+    }
+}
+
 /// A directory built under a temporary name next to its target and renamed at the end.
+///
+/// The target must be absent or empty: a staged tree never replaces (and so never deletes) data
+/// it did not write. A staging directory left by a killed writer is removed by
+/// [`remove_stale_staging`] at the next start.
 pub struct Staging {
     tmp: tempfile::TempDir,
     target: PathBuf,
 }
 
 impl Staging {
-    /// Starts staging `target` (its parent is created if needed).
+    /// Starts staging `target` (its parent is created if needed); refuses a target that holds
+    /// anything.
     pub fn new(target: &Path) -> Result<Staging> {
+        refuse_non_empty(target)?;
         let parent = target
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
@@ -33,7 +53,7 @@ impl Staging {
             .and_then(|n| n.to_str())
             .unwrap_or("synth");
         let tmp = tempfile::Builder::new()
-            .prefix(&format!(".{name}.partial-"))
+            .prefix(&staging_prefix(name))
             .tempdir_in(parent)
             .with_context(|| {
                 format!("cannot create a staging directory in {}", parent.display())
@@ -49,22 +69,72 @@ impl Staging {
         self.tmp.path()
     }
 
-    /// Replaces `target` by the staged tree (a previous tree is moved aside, then deleted).
+    /// Renames the staged tree into `target`. An empty directory in its place is removed first
+    /// (`remove_dir` removes only empty ones, so a file that appeared meanwhile is never lost);
+    /// on any error the staged tree is removed and the target left as it was.
     pub fn commit(self) -> Result<()> {
-        let staged = self.tmp.keep();
-        if self.target.exists() {
-            let old = staged.with_extension("old");
-            fs::rename(&self.target, &old)
-                .with_context(|| format!("cannot move {} aside", self.target.display()))?;
-            fs::rename(&staged, &self.target)
-                .with_context(|| format!("cannot rename into {}", self.target.display()))?;
-            fs::remove_dir_all(&old).with_context(|| format!("cannot remove {}", old.display()))?;
-        } else {
-            fs::rename(&staged, &self.target)
-                .with_context(|| format!("cannot rename into {}", self.target.display()))?;
+        if self.target.is_dir() {
+            fs::remove_dir(&self.target).with_context(|| {
+                format!(
+                    "cannot write {}: it is no longer empty (nothing there was replaced)",
+                    self.target.display()
+                )
+            })?;
         }
-        Ok(())
+        // `self.tmp` still owns the staged tree here: an error above drops and removes it.
+        let staged = self.tmp.keep();
+        fs::rename(&staged, &self.target).map_err(|e| {
+            let _ = fs::remove_dir_all(&staged);
+            anyhow::Error::new(e).context(format!("cannot rename into {}", self.target.display()))
+        })
     }
+}
+
+/// Fails, naming `target`, unless it is absent or an empty directory.
+pub fn refuse_non_empty(target: &Path) -> Result<()> {
+    if target.exists() && !is_absent_or_empty(target)? {
+        anyhow::bail!(
+            "{} already holds data; viper synth never replaces a tree (move it away or choose \
+             another --out)",
+            target.display()
+        );
+    }
+    Ok(())
+}
+
+/// Removes the staging directories (`.robotcar.partial-*`, `.nordland.partial-*`,
+/// `.tartanair.partial-*`) that killed writers left in `out`, and returns them.
+///
+/// Only call it while no other writer can be staging into `out` (the `viper synth` command
+/// holds an exclusive lock on `out` for that): a live writer's staging directory looks the same.
+pub fn remove_stale_staging(out: &Path) -> Result<Vec<PathBuf>> {
+    let entries = match fs::read_dir(out) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", out.display())),
+    };
+    let prefixes: Vec<String> = ["robotcar", "nordland", "tartanair"]
+        .iter()
+        .map(|n| staging_prefix(n))
+        .collect();
+    let mut removed = Vec::new();
+    for entry in entries {
+        let entry = entry.with_context(|| format!("cannot read {}", out.display()))?;
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if prefixes.iter().any(|p| name.starts_with(p.as_str())) {
+            let path = entry.path();
+            if path.is_dir() {
+                fs::remove_dir_all(&path)
+            } else {
+                fs::remove_file(&path)
+            }
+            .with_context(|| format!("cannot remove the stale {}", path.display()))?;
+            removed.push(path);
+        }
+    }
+    removed.sort();
+    Ok(removed)
 }
 
 /// Creates `dir` and its parents.
@@ -180,16 +250,54 @@ mod tests {
         );
         st.commit().unwrap();
         assert_eq!(fs::read(target.join("a")).unwrap(), b"1");
-        let st = Staging::new(&target).unwrap();
+        // A tree that holds data is never replaced: refused before anything is staged.
+        let err = Staging::new(&target)
+            .err()
+            .expect("a non-empty target is refused");
+        assert!(format!("{err:#}").contains("already holds data"), "{err:#}");
+        assert_eq!(fs::read(target.join("a")).unwrap(), b"1");
+        // Only the target remains: no staging directory is left behind.
+        assert_eq!(fs::read_dir(root.path()).unwrap().count(), 1);
+        // An empty directory in its place is taken.
+        let empty = root.path().join("tartanair");
+        fs::create_dir(&empty).unwrap();
+        let st = Staging::new(&empty).unwrap();
         fs::write(st.path().join("b"), b"2").unwrap();
         st.commit().unwrap();
-        assert!(!target.join("a").exists() && target.join("b").exists());
-        // Only the target remains: no staging or old directories are left behind.
+        assert_eq!(fs::read(empty.join("b")).unwrap(), b"2");
+        fs::remove_dir_all(&empty).unwrap();
+        // Filled while staging: the commit fails, the new file stays, the staged tree goes.
+        fs::create_dir(&empty).unwrap();
+        let st = Staging::new(&empty).unwrap();
+        fs::write(empty.join("theirs"), b"t").unwrap();
+        assert!(st.commit().is_err());
+        assert_eq!(fs::read(empty.join("theirs")).unwrap(), b"t");
+        fs::remove_dir_all(&empty).unwrap();
         assert_eq!(fs::read_dir(root.path()).unwrap().count(), 1);
         // A dropped (interrupted) staging leaves nothing.
         let st = Staging::new(&root.path().join("nordland")).unwrap();
         fs::write(st.path().join("c"), b"3").unwrap();
         drop(st);
         assert_eq!(fs::read_dir(root.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn stale_staging_directories_are_removed_and_nothing_else() {
+        let root = tempfile::tempdir().unwrap();
+        let stale = root.path().join(".nordland.partial-abc123");
+        fs::create_dir_all(stale.join("spring")).unwrap();
+        fs::write(stale.join("spring/1.png"), b"x").unwrap();
+        let stale_file = root.path().join(".robotcar.partial-zz");
+        fs::write(&stale_file, b"").unwrap();
+        fs::create_dir(root.path().join("nordland")).unwrap();
+        fs::write(root.path().join("notes.partial-keep"), b"mine").unwrap();
+        let removed = remove_stale_staging(root.path()).unwrap();
+        assert_eq!(removed, vec![stale.clone(), stale_file.clone()]);
+        assert!(!stale.exists() && !stale_file.exists());
+        assert!(root.path().join("nordland").is_dir());
+        assert!(root.path().join("notes.partial-keep").is_file());
+        assert!(remove_stale_staging(&root.path().join("none"))
+            .unwrap()
+            .is_empty());
     }
 }

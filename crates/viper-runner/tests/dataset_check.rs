@@ -1,0 +1,230 @@
+//! Data validated up front: `viper dataset check` decodes every frame and reads every depth file,
+//! naming each bad one; a tree holding only RobotCar's test traversals serves `dataset relevance
+//! --split test`; `viper describe` with a missing output folder fails before computing.
+
+use std::path::{Path, PathBuf};
+use std::process::Output;
+
+mod common;
+use common::{quick_worlds, viper};
+
+fn spec(name: &str) -> String {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../datasets-spec")
+        .join(format!("{name}.toml"))
+        .to_string_lossy()
+        .into_owned()
+}
+
+fn run(args: &[&str]) -> (Output, String, String) {
+    let out = viper().args(args).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    (out, stdout, stderr)
+}
+
+/// Files under `dir` with extension `ext`, sorted.
+fn files(dir: &Path, ext: &str) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == ext) {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The train frames of `env`, in order (from `viper dataset relevance --frames`).
+fn frames(root: &Path, dataset: &str, env: &str, dir: &Path) -> Vec<PathBuf> {
+    let list = dir.join(format!("{env}.txt"));
+    let (out, _, err) = run(&[
+        "dataset",
+        "relevance",
+        "--dataset",
+        &spec(dataset),
+        "--root",
+        &root.to_string_lossy(),
+        "--env",
+        env,
+        "--split",
+        "train",
+        "--out",
+        &dir.join(format!("{env}.npy")).to_string_lossy(),
+        "--frames",
+        &list.to_string_lossy(),
+    ]);
+    assert!(out.status.success(), "{err}");
+    std::fs::read_to_string(list)
+        .unwrap()
+        .lines()
+        .map(PathBuf::from)
+        .collect()
+}
+
+#[test]
+fn dataset_check_reports_every_bad_file_by_name() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = quick_worlds(tmp.path());
+    let root_s = root.to_string_lossy().into_owned();
+
+    // A clean tree passes.
+    let (out, stdout, err) = run(&[
+        "dataset",
+        "check",
+        "--dataset",
+        &spec("synth-nordland"),
+        "--root",
+        &root_s,
+    ]);
+    assert!(out.status.success(), "{err}");
+    assert!(stdout.contains(" 0 bad"), "{stdout}");
+
+    // A truncated PNG and one of random bytes.
+    let spring = frames(&root, "synth-nordland", "spring", tmp.path());
+    let (truncated, random) = (&spring[1], &spring[5]);
+    let bytes = std::fs::read(truncated).unwrap();
+    std::fs::write(truncated, &bytes[..bytes.len() / 2]).unwrap();
+    std::fs::write(
+        random,
+        (0..997u32)
+            .map(|i| (i * 7919 % 251) as u8)
+            .collect::<Vec<_>>(),
+    )
+    .unwrap();
+    // `dataset info` only lists the tree: it cannot see them.
+    let (out, _, _) = run(&[
+        "dataset",
+        "info",
+        "--dataset",
+        &spec("synth-nordland"),
+        "--root",
+        &root_s,
+    ]);
+    assert!(out.status.success());
+    let (out, _, err) = run(&[
+        "dataset",
+        "check",
+        "--dataset",
+        &spec("synth-nordland"),
+        "--root",
+        &root_s,
+    ]);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    for bad in [truncated, random] {
+        assert!(
+            err.contains(&bad.display().to_string()),
+            "{} not named: {err}",
+            bad.display()
+        );
+    }
+    assert!(err.contains("2 bad file(s)"), "{err}");
+
+    // A truncated depth .npy of TartanAir.
+    let depth = files(&root.join("tartanair"), "npy");
+    let npy = &depth[3];
+    let bytes = std::fs::read(npy).unwrap();
+    std::fs::write(npy, &bytes[..bytes.len() - 100]).unwrap();
+    let (out, _, err) = run(&[
+        "dataset",
+        "check",
+        "--dataset",
+        &spec("synth-tartanair"),
+        "--root",
+        &root_s,
+    ]);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains(&npy.display().to_string()), "{err}");
+}
+
+#[test]
+fn relevance_of_the_test_split_needs_only_the_test_traversals() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = quick_worlds(tmp.path());
+    std::fs::remove_dir_all(root.join("robotcar/train")).unwrap();
+    let root_s = root.to_string_lossy().into_owned();
+    let out_npy = tmp.path().join("sun.npy");
+    let (out, _, err) = run(&[
+        "dataset",
+        "relevance",
+        "--dataset",
+        &spec("synth-robotcar"),
+        "--root",
+        &root_s,
+        "--env",
+        "sun",
+        "--split",
+        "test",
+        "--out",
+        &out_npy.to_string_lossy(),
+    ]);
+    assert!(out.status.success(), "{err}");
+    assert!(out_npy.is_file());
+    // The train split is still required where it is asked for, with a clear error.
+    let (out, _, err) = run(&[
+        "dataset",
+        "relevance",
+        "--dataset",
+        &spec("synth-robotcar"),
+        "--root",
+        &root_s,
+        "--env",
+        "sun",
+        "--split",
+        "train",
+        "--out",
+        &out_npy.to_string_lossy(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(err.contains("train traversals"), "{err}");
+}
+
+#[test]
+fn describe_with_a_missing_output_folder_fails_before_computing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tmp.path().join("m.safetensors");
+    let (out, _, err) = run(&[
+        "model",
+        "init",
+        "--profile",
+        "quick",
+        "--aggregator",
+        "gem",
+        "--seed",
+        "0",
+        "--out",
+        &weights.to_string_lossy(),
+    ]);
+    assert!(out.status.success(), "{err}");
+    let images = tmp.path().join("images");
+    std::fs::create_dir(&images).unwrap();
+    image::RgbImage::new(16, 16)
+        .save(images.join("a.png"))
+        .unwrap();
+    let missing = tmp.path().join("no-such-dir");
+    let (out, _, err) = run(&[
+        "describe",
+        "--profile",
+        "quick",
+        "--aggregator",
+        "gem",
+        "--weights",
+        &weights.to_string_lossy(),
+        "--images",
+        &images.to_string_lossy(),
+        "--out",
+        &missing.join("x.npy").to_string_lossy(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        err.contains(&missing.display().to_string()) && err.contains("nothing was computed"),
+        "{err}"
+    );
+    assert!(!missing.exists());
+}
