@@ -287,3 +287,69 @@ fn a_cuda_device_in_a_cpu_build_is_a_clear_error_and_leaves_no_run() {
     );
     assert!(!run.exists(), "a failed start left {}", run.display());
 }
+
+/// Fault injection: the same command is started and SIGKILLed at pseudo-random moments (every
+/// step writes a checkpoint, so most kills land in or near a checkpoint write), then run to the
+/// end. Every restart must continue where the last good checkpoint left off, the result must
+/// equal an uninterrupted run's, and no temp folder or file of a killed writer may remain.
+#[test]
+fn random_kills_during_checkpoint_writes_resume_to_the_identical_result() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (root, spec) = fixture(dir);
+    let full = dir.join("full");
+    let out = train(dir, &root, &spec, &full).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let a = result(&full);
+
+    let run = dir.join("killed");
+    // fixed pseudo-random delays (a 64-bit LCG), so a failure can be replayed
+    let mut state: u64 = 0x5eed_0f_4b1d;
+    let mut kills = 0;
+    for _ in 0..8 {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let delay = Duration::from_millis(150 + (state >> 33) % 900);
+        let mut child = train(dir, &root, &spec, &run)
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(delay);
+        if child.try_wait().unwrap().is_some() {
+            break; // finished before this kill
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        kills += 1;
+    }
+    assert!(
+        kills >= 3,
+        "only {kills} kills landed: the delays are too long for this run"
+    );
+    let out = train(dir, &root, &spec, &run).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let b = result(&run);
+    assert_eq!(
+        a["evaluation"], b["evaluation"],
+        "resumed run differs after {kills} kills"
+    );
+    assert_eq!(a["recall"], b["recall"]);
+    let leftovers: Vec<String> = std::fs::read_dir(&run)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(".checkpoint") || n.starts_with(".tmp") || n == "checkpoint.old")
+        .collect();
+    assert!(
+        leftovers.is_empty(),
+        "temp files left after {kills} kills: {leftovers:?}"
+    );
+}
