@@ -308,7 +308,7 @@ fn random_kills_during_checkpoint_writes_resume_to_the_identical_result() {
 
     let run = dir.join("killed");
     // fixed pseudo-random delays (a 64-bit LCG), so a failure can be replayed
-    let mut state: u64 = 0x5eed_0f_4b1d;
+    let mut state: u64 = 0x5eed_0f4b_1d00;
     let mut kills = 0;
     for _ in 0..8 {
         state = state
