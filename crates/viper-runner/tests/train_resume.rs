@@ -307,19 +307,26 @@ fn random_kills_during_checkpoint_writes_resume_to_the_identical_result() {
     let a = result(&full);
 
     let run = dir.join("killed");
-    // fixed pseudo-random delays (a 64-bit LCG), so a failure can be replayed
+    // each attempt is killed once it has taken a new step (so the run always progresses), plus
+    // a pseudo-random 0-40 ms (a 64-bit LCG, replayable), which lands in or next to the
+    // checkpoint write that follows every step
     let mut state: u64 = 0x5eed_0f4b_1d00;
     let mut kills = 0;
-    for _ in 0..8 {
-        state = state
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        let delay = Duration::from_millis(150 + (state >> 33) % 900);
+    for _ in 0..6 {
+        let before = global_step(&run);
         let mut child = train(dir, &root, &spec, &run)
             .stderr(Stdio::null())
             .spawn()
             .unwrap();
-        std::thread::sleep(delay);
+        let t0 = Instant::now();
+        while global_step(&run) <= before && child.try_wait().unwrap().is_none() {
+            assert!(t0.elapsed() < Duration::from_secs(300), "no progress");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        std::thread::sleep(Duration::from_millis((state >> 33) % 40));
         if child.try_wait().unwrap().is_some() {
             break; // finished before this kill
         }
@@ -329,7 +336,7 @@ fn random_kills_during_checkpoint_writes_resume_to_the_identical_result() {
     }
     assert!(
         kills >= 3,
-        "only {kills} kills landed: the delays are too long for this run"
+        "only {kills} kills landed before the run finished"
     );
     let out = train(dir, &root, &spec, &run).output().unwrap();
     assert!(
