@@ -6,11 +6,13 @@
 //! * [`optim`]: SGD with momentum, PyTorch semantics (candle-nn's SGD has no momentum).
 //! * [`retrieval`]: a finished run's final model, top-1 retrieval on a test set (Fig. 3).
 //! * [`run`]: run identity and hash, run directory layout, `result.json` schema.
+//! * [`gpu_check`]: CPU-vs-GPU parity and step timing behind `viper gpu-check` (docs/gpu.md).
 //! * [`atomic`]: atomic file writes for results and checkpoints.
 //! * [`npy`]: 2-D float `.npy` matrices (descriptors, similarity, relevance) with clear errors.
 #![warn(missing_docs)]
 
 pub mod atomic;
+pub mod gpu_check;
 pub mod method;
 pub mod npy;
 pub mod optim;
