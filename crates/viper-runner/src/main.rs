@@ -35,6 +35,9 @@ enum Command {
     Synth(cli::synth::SynthArgs),
     /// Train one method on one dataset through all its environments (the continual run).
     Train(cli::train::TrainArgs),
+    /// The GPU path against the CPU path: parity, step time, a short run (docs/gpu.md).
+    #[command(hide = true)]
+    GpuCheck(cli::gpu_check::GpuCheckArgs),
 }
 
 fn main() -> ExitCode {
@@ -50,6 +53,7 @@ fn main() -> ExitCode {
         Command::Query(args) => cli::describe::run_query(args),
         Command::Synth(args) => cli::synth::run(args),
         Command::Train(args) => cli::train::run(args),
+        Command::GpuCheck(args) => cli::gpu_check::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

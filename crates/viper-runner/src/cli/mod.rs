@@ -2,6 +2,7 @@
 
 pub mod dataset;
 pub mod describe;
+pub mod gpu_check;
 pub mod metrics;
 pub mod model;
 pub mod pretrain;

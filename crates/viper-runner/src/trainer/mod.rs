@@ -102,10 +102,17 @@ impl ComputeDevice {
         match self {
             ComputeDevice::Cpu => Ok(Device::Cpu),
             ComputeDevice::Cuda(n) => Device::new_cuda(n).map_err(|e| {
-                anyhow::anyhow!(
-                    "cannot open CUDA device {n}: {e} (GPU training needs a build with \
-                     `cargo build --release --features cuda` on a machine with the CUDA toolkit)"
-                )
+                if cfg!(feature = "cuda") {
+                    anyhow::anyhow!(
+                        "cannot open CUDA device {n}: {e} (is there a GPU, with an NVIDIA driver \
+                         for CUDA 13 or newer? `nvidia-smi` lists what the driver sees)"
+                    )
+                } else {
+                    anyhow::anyhow!(
+                        "cannot open CUDA device {n}: {e} (GPU training needs a build with \
+                         `--features cuda`: `cargo xtask cuda-build`, docs/gpu.md)"
+                    )
+                }
             }),
         }
     }
