@@ -9,6 +9,7 @@ mod bench_train;
 mod cells;
 mod claims;
 mod cross_dataset;
+mod cuda;
 mod figures;
 mod table;
 
@@ -31,6 +32,10 @@ enum Task {
     CrossDataset(cross_dataset::CrossArgs),
     /// Figures from finished runs: evaluation-matrix heatmaps and Fig. 4 (PNG, plotters).
     Figures(figures::FigureArgs),
+    /// Build `viper --features cuda` with the pinned CUDA toolkit from PyPI (docs/gpu.md).
+    CudaBuild(cuda::CudaBuildArgs),
+    /// The cuda build's GPU-vs-CPU check: parity, step time, a short run (needs a GPU).
+    GpuCheck(cuda::GpuCheckArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -56,6 +61,8 @@ fn main() -> anyhow::Result<()> {
         Task::CrossDataset(args) => cross_dataset::run(args).map(|_| ()),
         Task::Figures(args) => figures::run(args),
         Task::BenchTrain(args) => bench_train::run(args),
+        Task::CudaBuild(args) => cuda::build(args),
+        Task::GpuCheck(args) => cuda::gpu_check(args),
     }
 }
 
