@@ -10,6 +10,7 @@ batches of 12 and 28 images. Prints one line per (aggregator, batch) in the Rust
 Optional: exits 0 with a message when torch is not installed.
 
 Usage: python3 tests/torch_profile_step.py --profile cpu [--threads 2] [--steps 5] [--warmup 1]
+       [--device cuda]   (the GPU side of `viper gpu-check`; each step ends with a synchronize)
 """
 import argparse
 import os
@@ -29,6 +30,7 @@ def main():
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     a = p.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
     try:
@@ -49,6 +51,17 @@ def main():
         return 2
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
+    dev = torch.device(a.device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        print(f"torch_profile_step: error: --device {a.device}: torch sees no GPU", file=sys.stderr)
+        return 2
+    if dev.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = False  # f32 like candle's cuBLAS calls
+        torch.backends.cudnn.allow_tf32 = False
+
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
     h, w = prof["input_height"], prof["input_width"]
     widths, d = prof["channels"], prof["descriptor_dim"]
     hidden, k = prof["mlp_hidden"], prof["netvlad_clusters"]
@@ -92,32 +105,35 @@ def main():
             vlad = F.normalize(F.normalize(vlad, dim=1).reshape(b, c * k), dim=1)
             return self.bn2(vlad @ self.hw)
 
-    print(f"torch {torch.__version__} --profile {a.profile}: input 3x{h}x{w}, {torch.get_num_threads()} threads, "
+    where = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"{torch.get_num_threads()} threads"
+    print(f"torch {torch.__version__} --profile {a.profile}: input 3x{h}x{w}, {where}, "
           f"median of {a.steps} steps after {a.warmup} warm-up")
     gen = torch.Generator().manual_seed(0)
     for name, head_cls in [("gem", Gem), ("netvlad", Loupe)]:
         for batch, negatives in [(12, 1), (28, 5)]:
-            net = nn.ModuleDict({"features": backbone(), "head": head_cls(widths[4])})
+            net = nn.ModuleDict({"features": backbone(), "head": head_cls(widths[4])}).to(dev)
             net.train()
             opt = torch.optim.SGD(net.parameters(), lr=0.002, momentum=0.9)
-            x = torch.rand(batch, 3, h, w)
+            x = torch.rand(batch, 3, h, w).to(dev)
             times = []
             for i in range(a.warmup + a.steps):
+                sync()
                 t0 = time.perf_counter()
                 opt.zero_grad(set_to_none=True)
                 f = net["features"](x)
                 g = F.normalize(net["head"](f.flatten(2).transpose(1, 2)), dim=1, eps=1e-8)
                 anc, pos, neg = g[:4], g[4:8], g[8:].reshape(4, negatives, -1)
-                j = torch.randint(negatives, (4,), generator=gen)
+                j = torch.randint(negatives, (4,), generator=gen).to(dev)
                 s_ap = (anc * pos).sum(1)
-                s_an = (anc * neg[torch.arange(4), j]).sum(1)
+                s_an = (anc * neg[torch.arange(4, device=dev), j]).sum(1)
                 loss = F.relu(s_an - s_ap + 1.0).mean()
                 loss.backward()
                 opt.step()
+                sync()
                 if i >= a.warmup:
                     times.append(time.perf_counter() - t0)
             s = statistics.median(times)
-            print(f"  {name:<8} batch {batch:>2}: median step {s:.3f} s, {batch / s:.1f} images/s")
+            print(f"  {name:<8} batch {batch:>2}: median step {s:.4f} s, {batch / s:.1f} images/s")
     return 0
 
 
