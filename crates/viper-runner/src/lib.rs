@@ -7,12 +7,14 @@
 //! * [`retrieval`]: a finished run's final model, top-1 retrieval on a test set (Fig. 3).
 //! * [`provenance`]: the build revision, machine and input hashes recorded in `result.json`.
 //! * [`run`]: run identity and hash, run directory layout, `result.json` schema.
+//! * [`gpu_check`]: CPU-vs-GPU parity and step timing behind `viper gpu-check` (docs/gpu.md).
 //! * [`atomic`]: atomic file writes for results and checkpoints.
 //! * [`lock`]: exclusive advisory locks on run folders and other single-writer folders.
 //! * [`npy`]: 2-D float `.npy` matrices (descriptors, similarity, relevance) with clear errors.
 #![warn(missing_docs)]
 
 pub mod atomic;
+pub mod gpu_check;
 pub mod lock;
 pub mod method;
 pub mod npy;
