@@ -4,7 +4,8 @@
 # path, then, when PyTorch is installed, the same `paper` step in PyTorch on the GPU.
 #
 # Usage: tests/gpu_check.sh [VIPER_BIN] [-- viper gpu-check arguments]
-#   VIPER_BIN defaults to target/cuda-build/release/viper (what `cargo xtask cuda-build` makes).
+#   VIPER_BIN defaults to target/cuda-build/release/viper (what `cargo xtask cuda-build` makes);
+#   a VIPER_BIN ending in .gz (gzip -1 of it, for carrying) is unpacked to $TMPDIR first.
 # Environment: GPU_CHECK_OUT (report folder, default target/viper/gpu-check), CUDA_LIB_DIRS
 # (extra folders holding libcudart.so.13, libcublas.so.13, libcublasLt.so.13, libcurand.so.10,
 # libnvrtc.so.13), TORCH_STEPS (PyTorch timed steps, default 5; 0 skips PyTorch).
@@ -16,6 +17,11 @@ if [[ $# -gt 0 && $1 != -- ]]; then bin=$1; shift; fi
 [[ ${1:-} == -- ]] && shift
 out=${GPU_CHECK_OUT:-target/viper/gpu-check}
 
+# The stripped cuda build is ~136 MB (candle's static quantized kernels); gzip -1 makes it
+# ~24 MB, small enough to carry: a .gz binary is unpacked first.
+if [[ $bin == *.gz && -f $bin ]]; then
+  gunzip -c "$bin" > "${TMPDIR:-/tmp}/viper-cuda" && chmod +x "${TMPDIR:-/tmp}/viper-cuda" && bin=${TMPDIR:-/tmp}/viper-cuda
+fi
 if [[ ! -x $bin ]]; then
   echo "gpu_check.sh: $bin: no cuda build of viper (cargo xtask cuda-build makes one)" >&2
   exit 2
