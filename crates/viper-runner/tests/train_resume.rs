@@ -59,6 +59,17 @@ fn result(run: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(run.join("result.json")).unwrap()).unwrap()
 }
 
+/// Runs the fixture's training to the end in `out` and returns its result.json.
+fn run_to_end(dir: &Path, root: &Path, spec: &Path, out: &Path) -> serde_json::Value {
+    let run = train(dir, root, spec, out).output().unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    result(out)
+}
+
 fn global_step(run: &Path) -> u64 {
     std::fs::read_to_string(run.join("progress.json"))
         .ok()
@@ -73,14 +84,7 @@ fn sigkill_and_resume_reproduce_the_uninterrupted_run() {
     let dir = tmp.path();
     let (root, spec) = fixture(dir);
 
-    let full = dir.join("full");
-    let out = train(dir, &root, &spec, &full).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let a = result(&full);
+    let a = run_to_end(dir, &root, &spec, &dir.join("full"));
 
     // Same run, killed (SIGKILL) once a few steps are checkpointed, then resumed.
     let killed = dir.join("killed");
@@ -297,14 +301,7 @@ fn random_kills_during_checkpoint_writes_resume_to_the_identical_result() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let (root, spec) = fixture(dir);
-    let full = dir.join("full");
-    let out = train(dir, &root, &spec, &full).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let a = result(&full);
+    let a = run_to_end(dir, &root, &spec, &dir.join("full"));
 
     let run = dir.join("killed");
     // each attempt is killed once it has taken a new step (so the run always progresses), plus
