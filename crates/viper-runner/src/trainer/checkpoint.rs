@@ -54,7 +54,7 @@ pub struct Progress {
     #[serde(default)]
     pub cosines: Vec<Vec<f64>>,
     /// recall@N per evaluation (before training first), environment and cut-off
-    /// ([`super::eval::RECALL_KS`]). Empty in checkpoints written before it existed.
+    /// (`eval::RECALL_KS`: 1, 5, 10, 20). Empty in checkpoints written before it existed.
     #[serde(default)]
     pub recalls: Vec<Vec<Vec<f64>>>,
 }
