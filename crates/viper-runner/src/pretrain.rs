@@ -106,7 +106,9 @@ impl PretrainConfig {
             margin: 0.35,
             centre_batches: true,
             // the benchmark's fine-tuning optimizer (PROTOCOL.md, Training: SGD 0.002, 0.9)
-            sgd_steps: if smoke { 60 } else { 400 },
+            // quick: none (VIPeR GeM diverged on the quick worlds from a quick SGD-phase start;
+            // not diagnosed yet, see the README)
+            sgd_steps: if smoke { 0 } else { 400 },
             sgd_lr: 2e-3,
             sgd_momentum: 0.9,
         }

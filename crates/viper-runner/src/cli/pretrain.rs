@@ -28,7 +28,7 @@ pub struct PretrainArgs {
     /// AdamW steps (default: the config's, 1500; 300 for quick).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// SGD steps after them at the fine-tuning learning rate (default: 400; 60 for quick).
+    /// SGD steps after them at the fine-tuning learning rate (default: 400; none for quick).
     #[arg(long)]
     pub sgd_steps: Option<usize>,
     /// Peak learning rate (default: the config's).
