@@ -276,17 +276,7 @@ pub fn time_step(
     };
     let model = Model::new(profile, aggregator, 0, DType::F32, device)?;
     let vars: Vec<_> = model.trainable_vars().into_iter().map(|(_, v)| v).collect();
-    let mut optimizer = SgdMomentum::new(
-        vars,
-        SgdConfig {
-            lr: 0.002,
-            momentum: 0.9,
-            dampening: 0.0,
-            weight_decay: 0.0,
-            nesterov: false,
-            max_grad_norm: None,
-        },
-    )?;
+    let mut optimizer = SgdMomentum::new(vars, SgdConfig::heavy_ball(0.002, 0.9))?;
     let mut miner = RandomMiner::new(0);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let unit = Uniform::new(0.0f32, 1.0)?;

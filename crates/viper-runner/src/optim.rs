@@ -47,6 +47,19 @@ pub struct SgdConfig {
 }
 
 impl SgdConfig {
+    /// Plain SGD with heavy-ball momentum `momentum` at `lr` (no dampening, weight decay,
+    /// Nesterov or clipping): the form every method config and the pretraining's SGD phase use.
+    pub fn heavy_ball(lr: f64, momentum: f64) -> Self {
+        Self {
+            lr,
+            momentum,
+            dampening: 0.0,
+            weight_decay: 0.0,
+            nesterov: false,
+            max_grad_norm: None,
+        }
+    }
+
     /// The largest curvature `h` of a quadratic `½hθ²` on which this optimizer does not diverge
     /// (weight decay and clipping aside): `2(1+μ)/(η(1−d))` for heavy-ball momentum μ with
     /// dampening d, `2(1+μ)/(η(1+2μ))` for Nesterov, from the roots of the update's
@@ -283,14 +296,7 @@ mod tests {
             );
         }
         // the figure quoted for EWC: μ 0.9, η 0.002 → 1900
-        let paper = SgdConfig {
-            lr: 0.002,
-            momentum: 0.9,
-            dampening: 0.0,
-            weight_decay: 0.0,
-            nesterov: false,
-            max_grad_norm: None,
-        };
+        let paper = SgdConfig::heavy_ball(0.002, 0.9);
         assert!((paper.max_stable_curvature() - 1900.0).abs() < 1e-9);
     }
 

@@ -259,14 +259,7 @@ pub fn pretrain(
     )?;
     let mut sgd = SgdMomentum::new(
         vars,
-        SgdConfig {
-            lr: config.sgd_lr,
-            momentum: config.sgd_momentum,
-            dampening: 0.0,
-            weight_decay: 0.0,
-            nesterov: false,
-            max_grad_norm: None,
-        },
+        SgdConfig::heavy_ball(config.sgd_lr, config.sgd_momentum),
     )?;
     let total_steps = config.steps + config.sgd_steps;
     // views of each place, in corpus order
