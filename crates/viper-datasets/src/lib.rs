@@ -20,6 +20,7 @@
 #![warn(missing_docs)]
 
 pub mod cache;
+pub mod check;
 pub mod dataset;
 pub mod decode;
 pub mod error;
@@ -33,6 +34,7 @@ pub mod stream;
 pub mod tartanair;
 
 pub use cache::{read_matrix_npy, write_matrix_npy, RelevanceCache};
+pub use check::{BadFile, CheckDepth};
 pub use dataset::{Dataset, Environment, Frame, FrameMeta, Sequence, Split};
 pub use decode::{ChwImage, FrameDecoder};
 pub use error::{DatasetError, Result};

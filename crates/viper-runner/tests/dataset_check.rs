@@ -228,3 +228,60 @@ fn describe_with_a_missing_output_folder_fails_before_computing() {
     );
     assert!(!missing.exists());
 }
+
+/// `viper train` checks every file's header and length before writing anything: a cut-short
+/// image fails the command at once, naming the file, and `--out` is never created.
+/// `--check-data` also finds damage inside a file whose header and end are intact.
+#[test]
+fn train_checks_the_data_before_writing_anything() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = quick_worlds(tmp.path());
+    let root_s = root.to_string_lossy().into_owned();
+    let spring = frames(&root, "synth-nordland", "spring", tmp.path());
+    let nordland = spec("synth-nordland");
+    let train = |extra: &[&str], out: &Path| {
+        let mut args = vec![
+            "train",
+            "--dataset",
+            &nordland,
+            "--root",
+            &root_s,
+            "--method",
+            "finetune",
+            "--profile",
+            "quick",
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        let out_s = out.to_string_lossy().into_owned();
+        let (o, _, err) = run(&[args.as_slice(), &["--out", &out_s]].concat());
+        (o, err)
+    };
+
+    // The last frame of spring, cut short: training would reach it only at the end.
+    let cut = spring.last().unwrap();
+    let bytes = std::fs::read(cut).unwrap();
+    std::fs::write(cut, &bytes[..bytes.len() - 30]).unwrap();
+    let out = tmp.path().join("run-cut");
+    let (o, err) = train(&[], &out);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains(&cut.display().to_string()), "{err}");
+    assert!(err.contains("1 bad file(s)"), "{err}");
+    assert!(!out.exists(), "--out was created");
+    std::fs::write(cut, &bytes).unwrap();
+
+    // Damage in the middle of an image: header and end intact, so only --check-data sees it.
+    let damaged = &spring[2];
+    let mut bytes = std::fs::read(damaged).unwrap();
+    let mid = bytes.len() / 2;
+    for b in &mut bytes[mid..mid + 16] {
+        *b ^= 0xA5;
+    }
+    std::fs::write(damaged, &bytes).unwrap();
+    let out = tmp.path().join("run-damaged");
+    let (o, err) = train(&["--check-data"], &out);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains(&damaged.display().to_string()), "{err}");
+    assert!(!err.contains("header check"), "{err}");
+    assert!(!out.exists(), "--out was created");
+}

@@ -61,6 +61,7 @@ fn fixture() -> &'static Fixture {
             stop_after_steps: None,
             method_file: None,
             progress_every_s: None,
+            check_data: false,
         };
         let result = train(spec, &run, options).unwrap();
         Fixture {

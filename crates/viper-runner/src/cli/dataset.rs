@@ -139,49 +139,17 @@ fn open_splits(dataset: &str, root: &Path, splits: &[Split]) -> anyhow::Result<D
 }
 
 fn check(args: CheckArgs) -> anyhow::Result<()> {
-    use rayon::prelude::*;
     let ds = open(&args.dataset, &args.root)?;
-    let size = ds.spec().image_size;
-    let mut frames: Vec<(&str, &Frame)> = Vec::new();
-    for env in ds.environments() {
-        for split in [Split::Train, Split::Test] {
-            for sequence in env.sequences(split) {
-                frames.extend(sequence.frames.iter().map(|f| (env.name.as_str(), f)));
-            }
-        }
-    }
-    let bar = progress(frames.len(), "check");
-    let mut bad: Vec<(PathBuf, String)> = frames
-        .par_iter()
-        .flat_map_iter(|(env, frame)| {
-            let mut errors = Vec::new();
-            if let Err(e) = ds.load_image(frame, size) {
-                errors.push((frame.image.clone(), e.to_string()));
-            }
-            // TartanAir: the depth .npy and pose of the frame (RobotCar's INS and Nordland's
-            // frame numbers were read when the tree was opened).
-            if let Err(e) = ds.geometry(env, frame) {
-                errors.push((frame.image.clone(), e.to_string()));
-            }
-            bar.inc(1);
-            errors
-        })
-        .collect();
+    let frames = ds.all_frames().len();
+    let bar = progress(frames, "check");
+    let bad = ds.check(viper_datasets::CheckDepth::Full, || bar.inc(1));
     bar.finish_and_clear();
-    bad.sort();
-    bad.dedup();
-    for (image, error) in &bad {
-        let shown = image.display().to_string();
-        if error.contains(&shown) {
-            eprintln!("bad: {error}");
-        } else {
-            eprintln!("bad: {shown}: {error}");
-        }
+    for b in &bad {
+        eprintln!("bad: {b}");
     }
     let name = &ds.spec().name;
     println!(
-        "{name}: {} frames in {} environments checked, {} bad",
-        frames.len(),
+        "{name}: {frames} frames in {} environments checked, {} bad",
         ds.environments().len(),
         bad.len()
     );

@@ -70,6 +70,10 @@ pub struct TrainArgs {
     /// Where to train: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: trainer::ComputeDevice,
+    /// Before training, decode every image and read every depth file of the datasets (as
+    /// `viper dataset check` does) instead of checking only each file's header and length.
+    #[arg(long)]
+    pub check_data: bool,
     /// Stop after this many optimizer steps, as if killed (for testing --resume).
     #[arg(long, hide = true)]
     pub stop_after_steps: Option<u64>,
@@ -89,6 +93,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             .filter(|m| m.ends_with(".toml"))
             .map(Path::new)
             .and_then(|p| std::fs::canonicalize(p).ok()),
+        check_data: args.check_data,
     };
     let (result, dir) = if let Some(dir) = &args.resume {
         (trainer::resume(dir, options), dir.clone())

@@ -74,6 +74,9 @@ pub struct TrainOptions {
     /// The method's config file, when it was given as one (hashed into the provenance; the spec
     /// keeps the resolved config).
     pub method_file: Option<std::path::PathBuf>,
+    /// Before training, decode every image and read every depth file (`--check-data`) instead
+    /// of only checking each file's header and length.
+    pub check_data: bool,
 }
 
 /// The device a run trains on.
@@ -891,6 +894,7 @@ pub fn train(spec: RunSpec, dir: &Path, options: TrainOptions) -> anyhow::Result
     let run_dir = RunDir::new(dir);
     let device = options.device.open()?;
     let mut trainer = Trainer::new(spec, run_dir.clone(), options, device)?;
+    trainer.check_data()?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let _lock = crate::lock::DirLock::acquire(dir, "a run folder")?;
     let hash = trainer.spec.hash();
@@ -955,10 +959,51 @@ pub fn resume(dir: &Path, options: TrainOptions) -> anyhow::Result<RunResult> {
     }
     let device = options.device.open()?;
     let trainer = Trainer::new(spec, run_dir, options, device)?;
+    trainer.check_data()?;
     trainer.continue_run()
 }
 
 impl Trainer {
+    /// Checks every frame file of the run's datasets before anything is written: each file's
+    /// header and length (cheap: no pixel decoded), or with `check_data` everything training
+    /// will read. A bad file fails the run now, naming every bad file, not hours later.
+    fn check_data(&self) -> anyhow::Result<()> {
+        use viper_datasets::CheckDepth;
+        let depth = if self.options.check_data {
+            CheckDepth::Full
+        } else {
+            CheckDepth::Headers
+        };
+        let mut bad = Vec::new();
+        for dataset in self.sequence.datasets() {
+            let frames = dataset.all_frames().len() as u64;
+            let pb = bar(frames, "check data", &self.options);
+            bad.extend(dataset.check(depth, || pb.inc(1)));
+            pb.finish_and_clear();
+        }
+        if bad.is_empty() {
+            return Ok(());
+        }
+        let shown = 20;
+        let mut lines: Vec<String> = bad.iter().take(shown).map(|b| format!("  {b}")).collect();
+        if bad.len() > shown {
+            lines.push(format!(
+                "  … and {} more (`viper dataset check` lists them all)",
+                bad.len() - shown
+            ));
+        }
+        bail!(
+            "{} bad file(s) in the run's data{}:\n{}",
+            bad.len(),
+            if self.options.check_data {
+                ""
+            } else {
+                " (header check; --check-data decodes every file)"
+            },
+            lines.join("\n")
+        )
+    }
+
     /// The input files recorded when the run started (`inputs.json`; a run started by an older
     /// version has none, and gets them from its spec now). A file that changed since is said on
     /// stderr and in `train.log`: the result keeps the hash the run started with.
