@@ -15,7 +15,8 @@
 //!
 //! Initial values are deterministic: each tensor is drawn from a `ChaCha8Rng` seeded by the
 //! model seed and the tensor's name (PyTorch default inits). Weights import from
-//! torchvision/DINOv2 safetensors with names checked; whole models save atomically.
+//! torchvision/DINOv2 safetensors with names checked, whole models from the reference PyTorch
+//! code's `.pth` checkpoints ([`reference`]); whole models save atomically.
 #![warn(missing_docs)]
 
 pub mod anyloc;
@@ -26,6 +27,8 @@ pub mod model;
 pub mod netvlad;
 pub mod ops;
 pub mod profile;
+pub mod pth;
+pub mod reference;
 pub mod store;
 pub mod vgg;
 pub mod vit;

@@ -286,13 +286,26 @@ impl Model {
         Ok(m)
     }
 
-    fn expected_shapes(&self, filter: &dyn Fn(&str) -> bool) -> BTreeMap<String, Vec<usize>> {
+    pub(crate) fn expected_shapes(
+        &self,
+        filter: &dyn Fn(&str) -> bool,
+    ) -> BTreeMap<String, Vec<usize>> {
         self.store
             .vars()
             .into_iter()
             .filter(|(n, _)| filter(n))
             .map(|(n, v)| (n, v.dims().to_vec()))
             .collect()
+    }
+
+    /// Overwrite the tensor `name` (same shape; converted to the model's dtype).
+    pub(crate) fn set_tensor(&self, name: &str, t: &Tensor) -> anyhow::Result<()> {
+        let var = self
+            .store
+            .get(name)
+            .with_context(|| format!("no tensor {name} in the model"))?;
+        var.set(&t.to_dtype(self.dtype)?.to_device(&self.device)?)?;
+        Ok(())
     }
 
     /// Save every tensor (f32) with the aggregator and profile as metadata, atomically.

@@ -1,12 +1,14 @@
 //! `viper model names` (every tensor of a model with its shape) and `viper model init`
 //! (write an initialised model, optionally with imported backbone weights and fitted
-//! NetVLAD / AnyLoc clusters).
+//! NetVLAD / AnyLoc clusters) and `viper model import` (a whole model from a `.pth` checkpoint
+//! of the reference PyTorch code).
 
 use super::describe::{build_model, list_images, load_batch};
 use anyhow::bail;
 use candle_core::Tensor;
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
+use viper_models::reference::{import_reference, ReferenceSource};
 
 /// Arguments of `viper model`.
 #[derive(Args)]
@@ -21,6 +23,28 @@ enum ModelCommand {
     Names(NamesArgs),
     /// Write an initialised model (.safetensors).
     Init(InitArgs),
+    /// Convert a checkpoint of the reference PyTorch code (.pth) to a model (.safetensors).
+    Import(ImportArgs),
+}
+
+#[derive(Args)]
+struct ImportArgs {
+    /// Which code wrote the checkpoint: airloop (VGG-19 + GeM) or viper-official (VGG-19 + GeM
+    /// or NetVLADLoupe).
+    #[arg(long = "from", value_name = "SOURCE")]
+    source: String,
+    /// The checkpoint (torch.save of the state dict, or of a dict holding it).
+    #[arg(value_name = "FILE.pth")]
+    file: PathBuf,
+    /// Aggregator of the checkpoint: gem or netvlad.
+    #[arg(long)]
+    aggregator: String,
+    /// Model profile: a built-in name (paper for the reference code's models) or a profile TOML.
+    #[arg(long)]
+    profile: String,
+    /// Output model file.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -78,7 +102,32 @@ pub fn run(args: ModelArgs) -> anyhow::Result<()> {
             Ok(())
         }
         ModelCommand::Init(a) => init(a),
+        ModelCommand::Import(a) => import(a),
     }
+}
+
+fn import(a: ImportArgs) -> anyhow::Result<()> {
+    let source: ReferenceSource = a.source.parse().map_err(anyhow::Error::msg)?;
+    let model = build_model(&a.profile, &a.aggregator, 0)?;
+    let r = import_reference(&model, source, &a.file)?;
+    model.save(&a.out)?;
+    eprintln!(
+        "imported {} tensors from {}{}{} ({} ignored); wrote {}",
+        r.loaded,
+        a.file.display(),
+        r.key
+            .as_ref()
+            .map(|k| format!(" (entry '{k}')"))
+            .unwrap_or_default(),
+        if r.stripped_module {
+            " (DataParallel `module.` prefix stripped)"
+        } else {
+            ""
+        },
+        r.ignored.len(),
+        a.out.display()
+    );
+    Ok(())
 }
 
 fn init(a: InitArgs) -> anyhow::Result<()> {
