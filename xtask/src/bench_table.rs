@@ -242,14 +242,20 @@ struct Report<'a> {
     claims: &'a [Check],
 }
 
+/// The JSON file of a table (docs/schemas/table.schema.json): the table's fields, then `claims`
+/// where there are any.
+pub fn report_json(table: &Table, checks: &[Check]) -> anyhow::Result<String> {
+    Ok(serde_json::to_string_pretty(&Report {
+        table,
+        claims: checks,
+    })? + "\n")
+}
+
 /// [`write_outputs`] with `checks` after the markdown table and as the JSON's `claims` array.
 pub fn write_report(table: &Table, checks: &[Check], stem: &str) -> anyhow::Result<()> {
     let dir = cells::output_dir();
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let json = serde_json::to_string_pretty(&Report {
-        table,
-        claims: checks,
-    })? + "\n";
+    let json = report_json(table, checks)?;
     for (ext, text) in [
         ("md", markdown_report(table, checks)),
         ("tex", table.latex()),

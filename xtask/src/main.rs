@@ -11,6 +11,8 @@ mod claims;
 mod cross_dataset;
 mod cuda;
 mod figures;
+#[cfg(test)]
+mod schemas;
 mod table;
 
 #[derive(Parser)]
