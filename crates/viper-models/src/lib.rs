@@ -16,7 +16,7 @@
 //! Initial values are deterministic: each tensor is drawn from a `ChaCha8Rng` seeded by the
 //! model seed and the tensor's name (PyTorch default inits). Weights import from
 //! torchvision/DINOv2 safetensors with names checked, whole models from the reference PyTorch
-//! code's `.pth` checkpoints ([`reference`]); whole models save atomically.
+//! code's `.pth` checkpoints ([`mod@reference`]); whole models save atomically.
 #![warn(missing_docs)]
 
 pub mod anyloc;
