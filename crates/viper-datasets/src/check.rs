@@ -200,31 +200,17 @@ pub fn npy_header(path: &Path) -> Result<(usize, usize)> {
         .map_err(|e| DatasetError::io(path, e))?;
     let npy = npyz::NpyFile::new(&header[..])
         .map_err(|e| DatasetError::format(path, format!("not a valid .npy file: {e}")))?;
-    let descr = npy.dtype().descr().trim_matches('\'').to_string();
-    if descr != "<f4" {
-        return Err(DatasetError::format(
-            path,
-            format!("depth dtype is '{descr}', expected '<f4' (little-endian float32)"),
-        ));
-    }
-    let shape = npy.shape().to_vec();
-    if shape.len() != 2 || shape.contains(&0) {
-        return Err(DatasetError::format(
-            path,
-            format!("depth shape is {shape:?}, expected (H, W)"),
-        ));
-    }
-    let expected = data_start + shape[0] * shape[1] * 4;
+    let (h, w) = crate::tartanair::depth_shape(&npy, path)?;
+    let expected = data_start + (h * w * 4) as u64;
     if len != expected {
         return Err(DatasetError::format(
             path,
             format!(
-                "{} bytes, but its header ({}×{} float32) says {expected}: truncated or padded",
-                len, shape[0], shape[1]
+                "{len} bytes, but its header ({h}×{w} float32) says {expected}: truncated or padded"
             ),
         ));
     }
-    Ok((shape[0] as usize, shape[1] as usize))
+    Ok((h, w))
 }
 
 fn read_up_to(file: &mut std::fs::File, buf: &mut [u8]) -> std::io::Result<usize> {

@@ -109,33 +109,38 @@ pub fn network_intrinsics(src_w: usize, src_h: usize, net_w: usize, net_h: usize
     }
 }
 
-/// Reads a TartanAir depth `.npy`: little-endian float32, C order, 2-D; returns `(data, H, W)`.
-/// NaN depths are an error (inf, as the sky may be, is kept: such probes never validate).
-pub fn read_depth_npy(path: &Path) -> Result<(Vec<f32>, usize, usize)> {
-    let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
-    let npy = npyz::NpyFile::new(&bytes[..])
-        .map_err(|e| DatasetError::format(path, format!("not a valid .npy file: {e}")))?;
-    let descr = npy.dtype().descr().trim_matches('\'').to_string();
+/// The `(H, W)` of a depth `.npy` header, which must be little-endian float32, C order, 2-D.
+pub(crate) fn depth_shape(header: &npyz::NpyHeader, path: &Path) -> Result<(usize, usize)> {
+    let descr = header.dtype().descr().trim_matches('\'').to_string();
     if descr != "<f4" {
         return Err(DatasetError::format(
             path,
             format!("depth dtype is '{descr}', expected '<f4' (little-endian float32)"),
         ));
     }
-    if npy.order() != npyz::Order::C {
+    if header.order() != npyz::Order::C {
         return Err(DatasetError::format(
             path,
             "depth is in Fortran order, expected C order",
         ));
     }
-    let shape = npy.shape().to_vec();
+    let shape = header.shape();
     if shape.len() != 2 || shape.contains(&0) {
         return Err(DatasetError::format(
             path,
             format!("depth shape is {shape:?}, expected (H, W)"),
         ));
     }
-    let (h, w) = (shape[0] as usize, shape[1] as usize);
+    Ok((shape[0] as usize, shape[1] as usize))
+}
+
+/// Reads a TartanAir depth `.npy`: little-endian float32, C order, 2-D; returns `(data, H, W)`.
+/// NaN depths are an error (inf, as the sky may be, is kept: such probes never validate).
+pub fn read_depth_npy(path: &Path) -> Result<(Vec<f32>, usize, usize)> {
+    let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
+    let npy = npyz::NpyFile::new(&bytes[..])
+        .map_err(|e| DatasetError::format(path, format!("not a valid .npy file: {e}")))?;
+    let (h, w) = depth_shape(&npy, path)?;
     let data: Vec<f32> = npy
         .into_vec()
         .map_err(|e| DatasetError::format(path, format!("truncated depth data: {e}")))?;
