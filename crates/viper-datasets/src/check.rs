@@ -168,39 +168,13 @@ pub fn npy_header(path: &Path) -> Result<(usize, usize)> {
         .metadata()
         .map_err(|e| DatasetError::io(path, e))?
         .len();
-    // Magic (6), version (2), header length (u16 in version 1, u32 in 2 and 3), header.
-    let mut prefix = [0u8; 12];
-    let got = read_up_to(&mut file, &mut prefix).map_err(|e| DatasetError::io(path, e))?;
-    if got < 10 || &prefix[..6] != b"\x93NUMPY" {
-        return Err(DatasetError::format(
-            path,
-            "not a .npy file (no NUMPY magic)",
-        ));
-    }
-    let (header_len, fixed) = match prefix[6] {
-        1 => (u16::from_le_bytes([prefix[8], prefix[9]]) as u64, 10),
-        2 | 3 if got == 12 => (
-            u32::from_le_bytes([prefix[8], prefix[9], prefix[10], prefix[11]]) as u64,
-            12,
-        ),
-        v => {
-            return Err(DatasetError::format(
-                path,
-                format!("unsupported .npy version {v}"),
-            ))
-        }
-    };
-    let data_start = fixed + header_len;
-    if len < data_start {
-        return Err(DatasetError::format(path, "truncated .npy header"));
-    }
-    let mut header = vec![0u8; data_start as usize];
-    file.seek(SeekFrom::Start(0))
-        .and_then(|_| file.read_exact(&mut header))
-        .map_err(|e| DatasetError::io(path, e))?;
-    let npy = npyz::NpyFile::new(&header[..])
+    // npyz leaves the reader at the first data byte, which gives the header's length.
+    let header = npyz::NpyHeader::from_reader(&mut file)
         .map_err(|e| DatasetError::format(path, format!("not a valid .npy file: {e}")))?;
-    let (h, w) = crate::tartanair::depth_shape(&npy, path)?;
+    let data_start = file
+        .stream_position()
+        .map_err(|e| DatasetError::io(path, e))?;
+    let (h, w) = crate::tartanair::depth_shape(&header, path)?;
     let expected = data_start + (h * w * 4) as u64;
     if len != expected {
         return Err(DatasetError::format(
@@ -211,15 +185,4 @@ pub fn npy_header(path: &Path) -> Result<(usize, usize)> {
         ));
     }
     Ok((h, w))
-}
-
-fn read_up_to(file: &mut std::fs::File, buf: &mut [u8]) -> std::io::Result<usize> {
-    let mut got = 0;
-    while got < buf.len() {
-        match file.read(&mut buf[got..])? {
-            0 => break,
-            n => got += n,
-        }
-    }
-    Ok(got)
 }
