@@ -66,6 +66,19 @@ pub struct TartanAirConfig {
     pub hard: usize,
     /// Frames per trajectory.
     pub frames: usize,
+    /// Scales the metres (and sway) per frame: below 1, consecutive frames overlap more (see
+    /// the README's TartanAir diagnosis). Not serialised at 1, so the default worlds keep
+    /// their hash.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub step_scale: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(x: &f64) -> bool {
+    *x == 1.0
 }
 
 /// All generation settings.
@@ -107,6 +120,7 @@ impl SynthConfig {
                     easy: 3,
                     hard: 2,
                     frames: 16,
+                    step_scale: 1.0,
                 },
             },
             Profile::Default => SynthConfig {
@@ -132,6 +146,7 @@ impl SynthConfig {
                     // 3 train trajectories × 150 = 450 writes in the 1-epoch environment:
                     // 3× the `cpu` profile's sensory FIFO (PROTOCOL.md, Benchmark regime)
                     frames: 150,
+                    step_scale: 1.0,
                 },
             },
         }

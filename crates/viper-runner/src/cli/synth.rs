@@ -31,6 +31,10 @@ pub struct SynthArgs {
     /// written; a dataset folder that holds anything is kept as it is, never replaced.
     #[arg(long)]
     pub force: bool,
+    /// Scale the TartanAir trajectories' metres per frame (default 1): below 1, consecutive
+    /// frames overlap more, as in the real dataset (README, TartanAir diagnosis).
+    #[arg(long, default_value_t = 1.0)]
+    pub tartanair_step_scale: f64,
 }
 
 /// The entries of `dir` other than its lock file, by name, sorted.
@@ -49,7 +53,14 @@ fn contents(dir: &Path) -> anyhow::Result<Vec<String>> {
 
 /// Runs `viper synth`.
 pub fn run(args: SynthArgs) -> anyhow::Result<()> {
-    let cfg = SynthConfig::profile(args.profile, args.seed);
+    if !(args.tartanair_step_scale.is_finite() && args.tartanair_step_scale > 0.0) {
+        anyhow::bail!(
+            "--tartanair-step-scale must be positive, got {}",
+            args.tartanair_step_scale
+        );
+    }
+    let mut cfg = SynthConfig::profile(args.profile, args.seed);
+    cfg.tartanair.step_scale = args.tartanair_step_scale;
     let show = std::io::stderr().is_terminal();
     let context = || {
         format!(

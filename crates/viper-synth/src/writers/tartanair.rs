@@ -88,11 +88,12 @@ pub fn scenes(cfg: &TartanAirConfig, seed: u64) -> Vec<Scene> {
                 .map(|(ti, (difficulty, tname))| {
                     let hard = difficulty == "Hard";
                     // Metres per frame: a fraction of the block period, at most 1.6 m (Easy) / 2.6 m (Hard).
-                    let step = if hard {
-                        (0.13 * lat.period()).min(2.6)
-                    } else {
-                        (0.08 * lat.period()).min(1.6)
-                    };
+                    let step = cfg.step_scale
+                        * if hard {
+                            (0.13 * lat.period()).min(2.6)
+                        } else {
+                            (0.08 * lat.period()).min(1.6)
+                        };
                     let len = step * cfg.frames as f64;
                     // The last Hard trajectory drives the last Easy one's route from the same
                     // start (both are test trajectories: revisits across the test set); the
@@ -131,7 +132,8 @@ pub fn scenes(cfg: &TartanAirConfig, seed: u64) -> Vec<Scene> {
                             let s = start + i as f64 * step;
                             let (p, yaw) = path.pose(s);
                             let (rn, re) = (-yaw.sin(), yaw.cos());
-                            let x = i as f64 / 30.0 * std::f64::consts::TAU;
+                            // the sway's period is a distance, not a frame count
+                            let x = i as f64 * cfg.step_scale / 30.0 * std::f64::consts::TAU;
                             Pose {
                                 n: p[0] + rn * lateral,
                                 e: p[1] + re * lateral,
@@ -250,4 +252,39 @@ pub fn write(
 /// Frames the writer will render for `cfg`.
 pub fn frame_count(cfg: &TartanAirConfig) -> usize {
     TARTANAIR_WORLDS.len() * (cfg.easy + cfg.hard) * cfg.frames
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Profile, SynthConfig};
+
+    fn mean_step(cfg: &TartanAirConfig) -> f64 {
+        let (mut sum, mut n) = (0.0, 0);
+        for scene in scenes(cfg, 3) {
+            for track in scene.tracks.iter().filter(|t| t.difficulty == "Easy") {
+                for w in track.poses.windows(2) {
+                    sum += ((w[1].n - w[0].n).powi(2) + (w[1].e - w[0].e).powi(2)).sqrt();
+                    n += 1;
+                }
+            }
+        }
+        sum / n as f64
+    }
+
+    #[test]
+    fn step_scale_scales_the_metres_per_frame_and_keeps_the_default_hash() {
+        let base = SynthConfig::profile(Profile::Default, 3).tartanair;
+        let mut half = base.clone();
+        half.step_scale = 0.5;
+        let ratio = mean_step(&half) / mean_step(&base);
+        // curves and the lateral offset make the chord slightly shorter than the arc
+        assert!((ratio - 0.5).abs() < 0.03, "ratio {ratio}");
+        // absent at 1 (the worlds' hash is their serialised config), read back as 1
+        let json = serde_json::to_value(&base).unwrap();
+        assert!(json.get("step_scale").is_none(), "{json}");
+        assert_eq!(serde_json::to_value(&half).unwrap()["step_scale"], 0.5);
+        let back: TartanAirConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(back, base);
+    }
 }
