@@ -41,6 +41,9 @@ use viper_synth::corpus::{render_corpus, Corpus, CorpusConfig};
 
 use crate::optim::{SgdConfig, SgdMomentum};
 
+/// The benchmark's triplet margin (PROTOCOL.md, Training; `TripletShape::margin`'s default).
+const TRIPLET_MARGIN: f64 = 1.0;
+
 /// Everything that determines a pretrained model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -77,6 +80,44 @@ pub struct PretrainConfig {
     pub sgd_lr: f64,
     /// Their momentum.
     pub sgd_momentum: f64,
+    /// Their loss (see [`SgdObjective`]). Not serialised when CosFace, so the configs from
+    /// before the option keep their hash (and cached models).
+    #[serde(default, skip_serializing_if = "SgdObjective::is_cosface")]
+    pub sgd_objective: SgdObjective,
+}
+
+/// The loss of the SGD phase. CosFace is the default: the triplet phase, measured on the `cpu`
+/// benchmark, left the GeM start near the random initialisation's before-training row and made
+/// Finetune NetVLAD lose on its first environment (README, TartanAir diagnosis).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SgdObjective {
+    /// The AdamW phase's CosFace loss on batch-centred descriptors, continued.
+    #[default]
+    Cosface,
+    /// The benchmark's fine-tuning loss (triplet on cosine, margin 1) on the descriptors the
+    /// model outputs, every image of the batch an anchor, its other view the positive, the
+    /// mean over the batch's other places as negatives (the expectation of the benchmark's
+    /// random negative; [`batch_all_triplet`]). The corpus mean is folded into the GeM bias
+    /// before the phase, so it starts from the CosFace space.
+    Triplet,
+}
+
+impl SgdObjective {
+    fn is_cosface(&self) -> bool {
+        *self == Self::Cosface
+    }
+}
+
+impl std::str::FromStr for SgdObjective {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "cosface" => Ok(Self::Cosface),
+            "triplet" => Ok(Self::Triplet),
+            _ => Err(format!("unknown SGD objective {s:?} (cosface or triplet)")),
+        }
+    }
 }
 
 impl PretrainConfig {
@@ -111,6 +152,7 @@ impl PretrainConfig {
             sgd_steps: if smoke { 0 } else { 400 },
             sgd_lr: 2e-3,
             sgd_momentum: 0.9,
+            sgd_objective: SgdObjective::Cosface,
         }
     }
 
@@ -222,6 +264,48 @@ fn cosface(
     Ok((loss, correct as f64 / b as f64))
 }
 
+/// Triplet loss on cosine similarity with every image an anchor: mean over anchors `i`, their
+/// positives `j` (same place, `j ≠ i`) and negatives `k` (other places) of
+/// `max(0, s_ik − s_ij + margin)`. Also returns the fraction of anchors whose nearest other
+/// image is a positive (the batch's top-1 accuracy).
+fn batch_all_triplet(
+    descriptors: &Tensor,
+    labels: &[usize],
+    margin: f64,
+) -> anyhow::Result<(Tensor, f64)> {
+    let (b, device) = (labels.len(), descriptors.device());
+    let g = crate::trainer::l2_normalize(descriptors)?;
+    let s = g.matmul(&g.t()?)?; // b×b
+    let (mut weights, mut count) = (vec![0f32; b * b * b], 0usize);
+    for i in 0..b {
+        for j in (0..b).filter(|&j| j != i && labels[j] == labels[i]) {
+            for k in (0..b).filter(|&k| labels[k] != labels[i]) {
+                weights[(i * b + j) * b + k] = 1.0;
+                count += 1;
+            }
+        }
+    }
+    anyhow::ensure!(
+        count > 0,
+        "a triplet batch needs two views of a place and two places"
+    );
+    let weights = Tensor::from_vec(weights, (b, b, b), device)?.to_dtype(descriptors.dtype())?;
+    let s_ap = s.unsqueeze(2)?; // [i, j, ·]
+    let s_an = s.unsqueeze(1)?; // [i, ·, k]
+    let hinge = ((s_an.broadcast_sub(&s_ap)? + margin)?.relu()? * weights)?;
+    let loss = (hinge.sum_all()? / count as f64)?;
+    let sims: Vec<Vec<f32>> = s.to_dtype(DType::F32)?.to_vec2()?;
+    let correct = (0..b)
+        .filter(|&i| {
+            let nearest = (0..b)
+                .filter(|&j| j != i)
+                .max_by(|&x, &y| sims[i][x].total_cmp(&sims[i][y]));
+            nearest.is_some_and(|j| labels[j] == labels[i])
+        })
+        .count();
+    Ok((loss, correct as f64 / b as f64))
+}
+
 /// Trains a model from its seed's random initialisation on the corpus.
 pub fn pretrain(
     config: &PretrainConfig,
@@ -257,8 +341,14 @@ pub fn pretrain(
             ..ParamsAdamW::default()
         },
     )?;
+    let triplet_phase = config.sgd_objective == SgdObjective::Triplet;
+    let sgd_vars = if triplet_phase {
+        vars[..vars.len() - 1].to_vec() // the class vectors are not used
+    } else {
+        vars
+    };
     let mut sgd = SgdMomentum::new(
-        vars,
+        sgd_vars,
         SgdConfig::heavy_ball(config.sgd_lr, config.sgd_momentum),
     )?;
     let total_steps = config.steps + config.sgd_steps;
@@ -279,6 +369,11 @@ pub fn pretrain(
     let pixels = 3 * size[0] * size[1];
     for step in 1..=total_steps {
         let adam_phase = step <= config.steps;
+        let triplet_step = !adam_phase && triplet_phase;
+        if step == config.steps + 1 && triplet_phase && config.centre_batches {
+            // the triplet phase trains the descriptors the model outputs
+            fold_mean_into_bias(&model, &images, size)?;
+        }
         if adam_phase {
             adam.set_learning_rate(learning_rate(config, step));
         } else {
@@ -296,11 +391,14 @@ pub fn pretrain(
         }
         let batch = Tensor::from_vec(data, (labels.len(), 3, size[0], size[1]), device)?;
         let mut descriptors = model.forward(&batch, Mode::Train)?;
-        if config.centre_batches {
-            descriptors = descriptors.broadcast_sub(&descriptors.mean_keepdim(0)?)?;
-        }
-        let (loss, accuracy) =
-            cosface(&descriptors, &classes, &labels, config.scale, config.margin)?;
+        let (loss, accuracy) = if triplet_step {
+            batch_all_triplet(&descriptors, &labels, TRIPLET_MARGIN)?
+        } else {
+            if config.centre_batches {
+                descriptors = descriptors.broadcast_sub(&descriptors.mean_keepdim(0)?)?;
+            }
+            cosface(&descriptors, &classes, &labels, config.scale, config.margin)?
+        };
         let value: f32 = loss.to_scalar()?;
         anyhow::ensure!(
             value.is_finite(),
@@ -326,7 +424,8 @@ pub fn pretrain(
         pb.inc(1);
     }
     pb.finish_and_clear();
-    if config.centre_batches {
+    let folded = triplet_phase && config.sgd_steps > 0;
+    if config.centre_batches && !folded {
         fold_mean_into_bias(&model, &images, size)?;
     }
     let report = PretrainReport {
@@ -433,6 +532,30 @@ mod tests {
     }
 
     #[test]
+    fn batch_all_triplet_matches_the_formula_on_a_hand_example() {
+        // places 0, 0, 1 with unit descriptors: s01 = 0.6, s02 = 0.8, s12 = 0
+        let dev = Device::Cpu;
+        let g = Tensor::new(&[[1f32, 0.0], [0.6, 0.8], [0.8, -0.6]], &dev).unwrap();
+        let (loss, acc) = batch_all_triplet(&g, &[0, 0, 1], 1.0).unwrap();
+        // triplets (i, j, k): (0, 1, 2): 0.8 − 0.6 + 1 = 1.2; (1, 0, 2): 0 − 0.6 + 1 = 0.4
+        let got: f32 = loss.to_scalar().unwrap();
+        assert!((got - 0.8).abs() < 1e-6, "{got}");
+        // nearest other image: 0 → 2 (wrong), 1 → 0 (right), 2 → 0 (wrong)
+        assert!((acc - 1.0 / 3.0).abs() < 1e-12);
+        // scale does not matter (cosine), and satisfied triplets contribute nothing
+        let (loss, _) = batch_all_triplet(&(g * 3.0).unwrap(), &[0, 0, 1], 0.1).unwrap();
+        let got: f32 = loss.to_scalar().unwrap();
+        // margin 0.1: (0, 1, 2): 0.8 − 0.6 + 0.1 = 0.3; (1, 0, 2): −0.5 → 0; mean 0.15
+        assert!((got - 0.15).abs() < 1e-6, "{got}");
+        assert!(batch_all_triplet(
+            &Tensor::zeros((2, 2), DType::F32, &dev).unwrap(),
+            &[0, 1],
+            1.0
+        )
+        .is_err());
+    }
+
+    #[test]
     fn learning_rate_warms_up_then_decays_to_a_twentieth() {
         let mut c = PretrainConfig::new("quick", "gem", 0);
         (c.steps, c.warmup, c.lr) = (110, 10, 1.0);
@@ -450,6 +573,76 @@ mod tests {
         b.steps += 1;
         assert_ne!(a.hash(), b.hash());
         assert_ne!(a.hash(), PretrainConfig::new("quick", "netvlad", 0).hash());
+        let mut c = a.clone();
+        c.sgd_objective = SgdObjective::Triplet;
+        assert_ne!(a.hash(), c.hash());
+        // the option is absent from a CosFace config, so the cached models made before it
+        // (`target/viper/pretrained/cpu/gem-c8f158e841c5.safetensors`) are still found
+        assert_eq!(
+            &PretrainConfig::new("cpu", "gem", 0).hash()[..12],
+            "c8f158e841c5"
+        );
+    }
+
+    #[test]
+    fn batch_all_triplet_gradient_matches_finite_differences() {
+        let dev = Device::Cpu;
+        let labels = [0, 0, 1, 1, 2, 2];
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let x: Vec<f64> = (0..labels.len() * 4)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let loss_at = |x: &[f64]| -> f64 {
+            let t = Tensor::from_vec(x.to_vec(), (labels.len(), 4), &dev).unwrap();
+            let (l, _) = batch_all_triplet(&t, &labels, 1.0).unwrap();
+            l.to_scalar::<f64>().unwrap()
+        };
+        let v = Var::from_tensor(&Tensor::from_vec(x.clone(), (labels.len(), 4), &dev).unwrap())
+            .unwrap();
+        let (l, _) = batch_all_triplet(v.as_tensor(), &labels, 1.0).unwrap();
+        let grad: Vec<f64> = l
+            .backward()
+            .unwrap()
+            .get(v.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for i in 0..x.len() {
+            let (mut up, mut down) = (x.clone(), x.clone());
+            up[i] += 1e-6;
+            down[i] -= 1e-6;
+            let numeric = (loss_at(&up) - loss_at(&down)) / 2e-6;
+            assert!(
+                (numeric - grad[i]).abs() < 1e-5,
+                "element {i}: {numeric} vs {}",
+                grad[i]
+            );
+        }
+    }
+
+    #[test]
+    fn a_triplet_sgd_phase_lowers_the_triplet_loss() {
+        let mut c = PretrainConfig::new("quick", "gem", 0);
+        c.corpus.worlds = 2;
+        c.corpus.places_per_world = 4;
+        c.corpus.views_per_place = 2;
+        c.corpus.image_size = [32, 48];
+        c.places_per_batch = 8;
+        // at the benchmark's 0.002 this 8-place `quick` model collapses instead (loss → 1, every
+        // cosine equal; measured 0.94 → 1.00), as VIPeR GeM did on `quick` from an SGD start
+        (c.steps, c.warmup, c.sgd_steps, c.sgd_lr) = (50, 5, 100, 5e-4);
+        c.sgd_objective = SgdObjective::Triplet;
+        let (_, report) = pretrain(&c, &Device::Cpu, true).unwrap();
+        // windows: steps 1–50 CosFace, 51–100 and 101–150 triplet (a loss in [0, 2])
+        let [_, first, second] = report.curve[..] else {
+            panic!("{:?}", report.curve)
+        };
+        assert!(
+            first.1 <= 2.0 && second.1 < first.1,
+            "{first:?} → {second:?}"
+        );
     }
 
     #[test]

@@ -31,6 +31,9 @@ pub struct PretrainArgs {
     /// SGD steps after them at the fine-tuning learning rate (default: 400; none for quick).
     #[arg(long)]
     pub sgd_steps: Option<usize>,
+    /// Loss of the SGD steps: cosface (the default) or triplet (the fine-tuning loss).
+    #[arg(long)]
+    pub sgd_objective: Option<viper_runner::pretrain::SgdObjective>,
     /// Peak learning rate (default: the config's).
     #[arg(long)]
     pub lr: Option<f64>,
@@ -61,6 +64,9 @@ pub fn config_of(args: &PretrainArgs) -> PretrainConfig {
     if let Some(steps) = args.sgd_steps {
         c.sgd_steps = steps;
     }
+    if let Some(objective) = args.sgd_objective {
+        c.sgd_objective = objective;
+    }
     c
 }
 
@@ -87,12 +93,13 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
     let report = pretrain_to(&config, &args.out, &device, args.quiet)?;
     let last = report.curve.last().copied().unwrap_or_default();
     println!(
-        "pretrained {} {} for {} AdamW + {} SGD steps ({:.0} s corpus, {:.0} s training): loss \
+        "pretrained {} {} for {} AdamW + {} SGD ({:?}) steps ({:.0} s corpus, {:.0} s training): loss \
          {:.3}, batch accuracy {:.2} → {}",
         config.profile,
         config.aggregator,
         config.steps,
         config.sgd_steps,
+        config.sgd_objective,
         report.render_s,
         report.train_s,
         last.1,
