@@ -7,7 +7,8 @@ LeakyReLU 0.01; NetVLAD = PointNetVLAD's Loupe with BatchNorm), then times forwa
 + triplet loss on cosine similarity (4 anchors, 1 positive, 1 or 5 negatives, one random
 positive and negative per anchor, margin 1) + backward + SGD with momentum 0.9, lr 0.002, for
 batches of 12 and 28 images. Prints one line per (aggregator, batch) in the Rust format.
-Optional: exits 0 with a message when torch is not installed.
+Optional: exits 0 with a message when torch is not installed. `load_profile`, `build_net` and
+`descriptors` are shared with tests/torch_method_step.py (a method's full step).
 
 Usage: python3 tests/torch_profile_step.py --profile cpu [--threads 2] [--steps 5] [--warmup 1]
        [--device cuda]   (the GPU side of `viper gpu-check`; each step ends with a synchronize)
@@ -24,45 +25,23 @@ PROFILES = Path(__file__).resolve().parent.parent / "crates" / "viper-models" / 
 CONVS_PER_BLOCK = [2, 2, 4, 4, 4]
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--profile", default="cpu")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--steps", type=int, default=5)
-    p.add_argument("--warmup", type=int, default=1)
-    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    a = p.parse_args()
-    os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
-    try:
-        import torch
-        import torch.nn as nn
-        import torch.nn.functional as F
-    except ImportError:
-        print("torch_profile_step: skipped: PyTorch is not installed (pip install torch)")
-        return 0
-    path = PROFILES / f"{a.profile}.toml"
+def load_profile(name):
+    """The profile TOML as a dict; (None, message) when it cannot be used."""
+    path = PROFILES / f"{name}.toml"
     try:
         prof = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as e:
-        print(f"torch_profile_step: error: {path}: {e}", file=sys.stderr)
-        return 2
+        return None, f"{path}: {e}"
     if prof.get("backbone", "vgg19") != "vgg19":
-        print(f"torch_profile_step: error: {path}: only VGG-19 profiles are supported", file=sys.stderr)
-        return 2
-    torch.set_num_threads(a.threads)
-    torch.manual_seed(0)
-    dev = torch.device(a.device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        print(f"torch_profile_step: error: --device {a.device}: torch sees no GPU", file=sys.stderr)
-        return 2
-    if dev.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = False  # f32 like candle's cuBLAS calls
-        torch.backends.cudnn.allow_tf32 = False
+        return None, f"{path}: only VGG-19 profiles are supported"
+    return prof, None
 
-    def sync():
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-    h, w = prof["input_height"], prof["input_width"]
+
+def build_net(prof, aggregator):
+    """The profile's model as viper-models builds it: {"features": VGG, "head": GeM or Loupe}."""
+    import torch
+    import torch.nn as nn
+    import torch.nn.functional as F
     widths, d = prof["channels"], prof["descriptor_dim"]
     hidden, k = prof["mlp_hidden"], prof["netvlad_clusters"]
 
@@ -105,13 +84,56 @@ def main():
             vlad = F.normalize(F.normalize(vlad, dim=1).reshape(b, c * k), dim=1)
             return self.bn2(vlad @ self.hw)
 
+    head = {"gem": Gem, "netvlad": Loupe}[aggregator]
+    return nn.ModuleDict({"features": backbone(), "head": head(widths[4])})
+
+
+def descriptors(net, x):
+    """Raw (not normalised) descriptors B x d of images x: backbone, then the head over positions."""
+    return net["head"](net["features"](x).flatten(2).transpose(1, 2))
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--profile", default="cpu")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    a = p.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
+    try:
+        import torch
+        import torch.nn.functional as F
+    except ImportError:
+        print("torch_profile_step: skipped: PyTorch is not installed (pip install torch)")
+        return 0
+    prof, problem = load_profile(a.profile)
+    if problem:
+        print(f"torch_profile_step: error: {problem}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    dev = torch.device(a.device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        print(f"torch_profile_step: error: --device {a.device}: torch sees no GPU", file=sys.stderr)
+        return 2
+    if dev.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = False  # f32 like candle's cuBLAS calls
+        torch.backends.cudnn.allow_tf32 = False
+
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+    h, w = prof["input_height"], prof["input_width"]
+
     where = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"{torch.get_num_threads()} threads"
     print(f"torch {torch.__version__} --profile {a.profile}: input 3x{h}x{w}, {where}, "
           f"median of {a.steps} steps after {a.warmup} warm-up")
     gen = torch.Generator().manual_seed(0)
-    for name, head_cls in [("gem", Gem), ("netvlad", Loupe)]:
+    for name in ["gem", "netvlad"]:
         for batch, negatives in [(12, 1), (28, 5)]:
-            net = nn.ModuleDict({"features": backbone(), "head": head_cls(widths[4])}).to(dev)
+            net = build_net(prof, name).to(dev)
             net.train()
             opt = torch.optim.SGD(net.parameters(), lr=0.002, momentum=0.9)
             x = torch.rand(batch, 3, h, w).to(dev)
@@ -120,8 +142,7 @@ def main():
                 sync()
                 t0 = time.perf_counter()
                 opt.zero_grad(set_to_none=True)
-                f = net["features"](x)
-                g = F.normalize(net["head"](f.flatten(2).transpose(1, 2)), dim=1, eps=1e-8)
+                g = F.normalize(descriptors(net, x), dim=1, eps=1e-8)
                 anc, pos, neg = g[:4], g[4:8], g[8:].reshape(4, negatives, -1)
                 j = torch.randint(negatives, (4,), generator=gen).to(dev)
                 s_ap = (anc * pos).sum(1)

@@ -5,7 +5,8 @@
 //! batch laid out as [anchors | positives | negatives] (4 anchors; B = 12 is AirLoop's 4×(1+1+1),
 //! B = 28 is VIPeR's 4×(1+1+5)), random mining → backward → SGD with momentum over every
 //! trainable variable. Regularizer terms and the teacher forward are not included: their
-//! overhead is measured per term by `cargo bench -p viper-regularizers`.
+//! overhead is measured per term by `cargo bench -p viper-regularizers`, and a method's whole
+//! step (teacher and terms included) by `--method M` (`bench_method.rs`).
 //! Compare with `python3 tests/torch_vgg_step.py --profile P` (the GeM head in PyTorch).
 //! The step is `viper_runner::gpu_check::time_step`, which `viper gpu-check` also times on a GPU.
 

@@ -13,6 +13,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, Uniform};
+use std::path::PathBuf;
 use std::time::Instant;
 use viper_kernels::ConvParams;
 
@@ -58,7 +59,22 @@ pub struct Args {
     /// Time a real training step of this model profile instead (paper, cpu, quick or a TOML
     /// path): GeM and NetVLAD, 12 and 28 images; `--batch/--height/--width/--impl` are ignored.
     #[arg(long)]
-    profile: Option<String>,
+    pub(crate) profile: Option<String>,
+    /// With --profile: time the trainer's real step of this method (finetune, airloop, viper, …
+    /// or a .toml file) from its second environment on, both aggregators, and one evaluation;
+    /// then the same in PyTorch (tests/torch_method_step.py) when torch is importable.
+    #[arg(long, requires = "profile")]
+    pub(crate) method: Option<String>,
+    /// Python interpreter for the PyTorch side of --method (default: python3 from PATH).
+    #[arg(long, requires = "method")]
+    pub(crate) python: Option<PathBuf>,
+    /// Frames of the timed evaluation (--method); a test environment of the cpu benchmark's
+    /// synthetic RobotCar has 300.
+    #[arg(long, default_value_t = 300)]
+    pub(crate) eval_frames: usize,
+    /// Timed evaluations (--method; the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub(crate) eval_repeats: usize,
 }
 
 struct Layer {
@@ -151,6 +167,18 @@ pub fn run(args: Args) -> Result<()> {
         .num_threads(args.threads)
         .build_global()
         .context("building the rayon pool")?;
+    if let (Some(profile), Some(method)) = (&args.profile, &args.method) {
+        return crate::bench_method::run(&crate::bench_method::MethodBench {
+            profile,
+            method,
+            threads: args.threads,
+            steps: args.steps,
+            warmup: args.warmup,
+            eval_frames: args.eval_frames,
+            eval_repeats: args.eval_repeats,
+            python: args.python.as_deref(),
+        });
+    }
     if let Some(profile) = &args.profile {
         return crate::bench_step::run(profile, args.threads, args.steps, args.warmup);
     }
@@ -228,4 +256,66 @@ pub fn run(args: Args) -> Result<()> {
         fwd_flops / f / 1e9
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Args;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    fn try_parse(flags: &[&str]) -> Result<Args, clap::Error> {
+        Cli::try_parse_from(std::iter::once("xtask").chain(flags.iter().copied())).map(|c| c.args)
+    }
+
+    #[test]
+    fn method_flags_parse_with_their_defaults() {
+        let a: Args = crate::parse_task_args(&[
+            "--profile",
+            "quick",
+            "--method",
+            "viper",
+            "--python",
+            "/opt/venv/bin/python",
+        ]);
+        assert_eq!(a.profile.as_deref(), Some("quick"));
+        assert_eq!(a.method.as_deref(), Some("viper"));
+        assert_eq!(
+            a.python.as_deref(),
+            Some(std::path::Path::new("/opt/venv/bin/python"))
+        );
+        assert_eq!((a.eval_frames, a.eval_repeats, a.steps), (300, 3, 5));
+        let a: Args = crate::parse_task_args(&[
+            "--profile",
+            "cpu",
+            "--method",
+            "configs/methods/airloop.toml",
+            "--eval-frames",
+            "96",
+            "--eval-repeats",
+            "1",
+        ]);
+        assert_eq!((a.eval_frames, a.eval_repeats, a.python), (96, 1, None));
+    }
+
+    #[test]
+    fn method_needs_a_profile_and_python_needs_a_method() {
+        assert!(try_parse(&["--method", "viper"]).is_err());
+        assert!(try_parse(&["--profile", "quick", "--python", "python3"]).is_err());
+        assert!(try_parse(&[
+            "--profile",
+            "quick",
+            "--method",
+            "viper",
+            "--eval-frames",
+            "x"
+        ])
+        .is_err());
+        assert!(try_parse(&["--profile", "quick"]).unwrap().method.is_none());
+    }
 }

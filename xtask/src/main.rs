@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_method;
 mod bench_step;
 mod bench_table;
 mod bench_train;
@@ -24,7 +25,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Task {
-    /// Time a VGG-19 CPU training step: stock candle vs viper-kernels (issue 7).
+    /// Time a VGG-19 CPU training step: stock candle vs viper-kernels (issue 7), or a method's
+    /// real trainer step and one evaluation against PyTorch (`--profile P --method M`, issue 13).
     BenchTrain(bench_train::Args),
     /// Table I: the 10 method rows on the three datasets (synthetic worlds unless --data-root).
     BenchTable(bench_table::TableArgs),

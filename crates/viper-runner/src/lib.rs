@@ -7,6 +7,7 @@
 //! * [`retrieval`]: a finished run's final model, top-1 retrieval on a test set (Fig. 3).
 //! * [`provenance`]: the build revision, machine and input hashes recorded in `result.json`.
 //! * [`run`]: run identity and hash, run directory layout, `result.json` schema.
+//! * [`bench`](mod@bench): the trainer's step of a method and one evaluation, timed on random images.
 //! * [`gpu_check`]: CPU-vs-GPU parity and step timing behind `viper gpu-check` (docs/gpu.md).
 //! * [`atomic`]: atomic file writes for results and checkpoints.
 //! * [`lock`]: exclusive advisory locks on run folders and other single-writer folders.
@@ -14,6 +15,7 @@
 #![warn(missing_docs)]
 
 pub mod atomic;
+pub mod bench;
 pub mod gpu_check;
 pub mod lock;
 pub mod method;

@@ -98,7 +98,7 @@ pub enum SgdObjective {
     /// The benchmark's fine-tuning loss (triplet on cosine, margin 1) on the descriptors the
     /// model outputs, every image of the batch an anchor, its other view the positive, the
     /// mean over the batch's other places as negatives (the expectation of the benchmark's
-    /// random negative; [`batch_all_triplet`]). The corpus mean is folded into the GeM bias
+    /// random negative). The corpus mean is folded into the GeM bias
     /// before the phase, so it starts from the CosFace space.
     Triplet,
 }

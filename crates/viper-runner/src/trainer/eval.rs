@@ -69,17 +69,29 @@ pub fn describe(
     size: [usize; 2],
     bar: &ProgressBar,
 ) -> anyhow::Result<Tensor> {
+    let batches = dataset
+        .stream(Split::Test, env, size)?
+        .map(|b| b.map(|b| (b.images, b.frames.len())).map_err(Into::into));
+    describe_batches(model, batches, size, bar, env)
+}
+
+/// Descriptors (N×d, L2-normalised) of batches of images (CHW `f32`, with their frame
+/// counts) of environment `env`, in order: the work of [`describe`] after decoding, shared
+/// with [`crate::bench`].
+pub(crate) fn describe_batches(
+    model: &Model,
+    batches: impl IntoIterator<Item = anyhow::Result<(Vec<f32>, usize)>>,
+    size: [usize; 2],
+    bar: &ProgressBar,
+    env: &str,
+) -> anyhow::Result<Tensor> {
     let device: &Device = model.device();
     let mut parts = Vec::new();
-    for batch in dataset.stream(Split::Test, env, size)? {
-        let batch = batch?;
-        let images = Tensor::from_vec(
-            batch.images,
-            (batch.frames.len(), 3, size[0], size[1]),
-            device,
-        )?;
+    for batch in batches {
+        let (pixels, frames) = batch?;
+        let images = Tensor::from_vec(pixels, (frames, 3, size[0], size[1]), device)?;
         parts.push(model.forward(&images, Mode::Eval)?.detach());
-        bar.inc(batch.frames.len() as u64);
+        bar.inc(frames as u64);
     }
     anyhow::ensure!(!parts.is_empty(), "environment {env} has no test frames");
     Ok(l2_normalize(&Tensor::cat(&parts, 0)?)?)
@@ -122,6 +134,13 @@ pub fn evaluate_one(
 ) -> anyhow::Result<EnvScore> {
     let dataset = &sequence.datasets()[set.dataset];
     let g = describe(model, dataset, &set.local, size, bar)?;
+    score(&g, &set.relevant, &set.env)
+}
+
+/// R@100P, recall@N and the mean pairwise cosine of L2-normalised descriptors `g` (N×d)
+/// against the N×N relevance `relevant`; `env` names the set in errors.
+pub(crate) fn score(g: &Tensor, relevant: &[bool], env: &str) -> anyhow::Result<EnvScore> {
+    let n = g.dim(0)?;
     let sim: Vec<f32> = g
         .matmul(&g.t()?)?
         .to_dtype(candle_core::DType::F32)?
@@ -129,19 +148,17 @@ pub fn evaluate_one(
         .to_vec1()?;
     anyhow::ensure!(
         sim.iter().all(|s| s.is_finite()),
-        "non-finite descriptor similarity on environment {}",
-        set.env
+        "non-finite descriptor similarity on environment {env}"
     );
-    let n = set.n;
     let mean_cosine = off_diagonal_mean(&sim, n);
     let sim = SquareMatrix::new(&sim, n).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let rel = SquareMatrix::new(&set.relevant, n).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let rel = SquareMatrix::new(relevant, n).map_err(|e| anyhow::anyhow!("{e}"))?;
     let r100p = r100p_per_query(sim, rel)
         .map_err(|e| anyhow::anyhow!("{e}"))
-        .with_context(|| format!("R@100P on {}", set.env))?;
+        .with_context(|| format!("R@100P on {env}"))?;
     let recall = recall_at_k(sim, rel, &RECALL_KS)
         .map_err(|e| anyhow::anyhow!("{e}"))
-        .with_context(|| format!("recall@N on {}", set.env))?
+        .with_context(|| format!("recall@N on {env}"))?
         .recall;
     Ok(EnvScore {
         r100p,

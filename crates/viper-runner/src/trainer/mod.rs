@@ -22,6 +22,7 @@ mod frames;
 pub mod logs;
 mod loss;
 mod sequence;
+pub(crate) mod step;
 
 use std::collections::HashSet;
 use std::io::Write;
@@ -38,16 +39,17 @@ use viper_datasets::{Cut, RelevanceCache, Split};
 use viper_memory::{
     AnyMemory, BalancedPairConfig, BalancedPairMemory, Cuts, ReplayMemory, TupleSpec,
 };
-use viper_mining::{AnyMiner, Miner};
-use viper_models::{AggregatorKind, Mode, Model, ModelProfile};
-use viper_regularizers::{Regularization, Regularizer, StepContext};
+use viper_mining::AnyMiner;
+use viper_models::{AggregatorKind, Model, ModelProfile};
+use viper_regularizers::{Regularization, Regularizer};
 
 pub use checkpoint::Progress;
 pub use frames::FrameId;
 pub use loss::{l2_normalize, triplet_loss, TripletLoss};
 pub use sequence::{EnvRef, EnvSequence};
+pub use step::StepPhases;
 
-use crate::method::{MemoryConfig, MinerConfig, TeacherMode, TripletShape};
+use crate::method::{MemoryConfig, MethodConfig, MinerConfig, TripletShape};
 use crate::optim::SgdMomentum;
 use crate::run::{RunDir, RunResult, RunSpec};
 use frames::FrameBook;
@@ -198,7 +200,18 @@ fn memory_of(config: &MemoryConfig) -> anyhow::Result<AnyMemory<FrameId>> {
     m.build().map_err(|e| anyhow::anyhow!("memory: {e}"))
 }
 
-fn miner_of(config: &MinerConfig, seed: u64) -> AnyMiner {
+/// A method's regularizer terms, their quadratic penalties' curvature bounded as the method says.
+pub(crate) fn regularization_of(method: &MethodConfig) -> anyhow::Result<Regularization> {
+    let mut regularization = Regularization::from_configs(&method.regularizers)?;
+    let kappa = method.training.penalty_curvature_limit;
+    if kappa > 0.0 {
+        regularization
+            .limit_quadratic_curvature(kappa * method.optimizer.max_stable_curvature())?;
+    }
+    Ok(regularization)
+}
+
+pub(crate) fn miner_of(config: &MinerConfig, seed: u64) -> AnyMiner {
     use viper_mining::{AdaptiveConfig, MinerConfig as M, SmartConfig};
     match config {
         MinerConfig::Random => M::Random {
@@ -320,12 +333,7 @@ impl Trainer {
             _ => None,
         };
         let miner = miner_of(&spec.method.miner, spec.seed);
-        let mut regularization = Regularization::from_configs(&spec.method.regularizers)?;
-        let kappa = spec.method.training.penalty_curvature_limit;
-        if kappa > 0.0 {
-            regularization
-                .limit_quadratic_curvature(kappa * spec.method.optimizer.max_stable_curvature())?;
-        }
+        let regularization = regularization_of(&spec.method)?;
         let book = FrameBook::new(&sequence, size);
         let progress = Progress::new(sequence.len());
         Ok(Self {
@@ -499,79 +507,38 @@ impl Trainer {
             shape.anchors += replay.len();
         }
         let images = self.images_tensor(&ids)?;
-        let descriptors = self.model.forward(&images, Mode::Train)?;
-        let teacher_descriptors = match (&self.teacher, self.regularization.needs_teacher()) {
-            (Some(t), true) => {
-                let mode = match self.spec.method.training.teacher_mode {
-                    TeacherMode::Eval => Mode::Eval,
-                    TeacherMode::Train => Mode::Train,
-                };
-                Some(t.forward(&images, mode)?.detach())
-            }
-            _ => None,
-        };
-        // relu(NaN) is 0 in candle, so a diverged model can still give a finite loss: check the
-        // descriptors themselves.
-        let descriptor_sum: f32 = descriptors.sum_all()?.to_scalar()?;
-        if !descriptor_sum.is_finite() {
-            bail!(
-                "non-finite descriptors at environment {} step {} (the model diverged); \
-                 the last good checkpoint in {} is intact",
-                self.env_names()[env],
-                self.progress.global_step + 1,
-                self.dir.checkpoint().display()
-            );
-        }
-        let triplet = triplet_loss(&descriptors, &shape, &mut self.miner)?;
-        let ctx = StepContext {
-            descriptors: &descriptors,
-            teacher_descriptors: teacher_descriptors.as_ref(),
+        let parts = step::StepParts {
+            model: &self.model,
+            teacher: self.teacher.as_ref(),
+            teacher_mode: self.spec.method.training.teacher_mode,
             vars: &self.vars,
+            optimizer: &mut self.optimizer,
+            miner: &mut self.miner,
+            regularization: &mut self.regularization,
         };
-        let terms = self.regularization.step_losses(&ctx)?;
-        let mut total = triplet.loss.clone();
-        if let Some(reg) = Regularization::weighted_sum(&terms)? {
-            total = (total + reg)?;
-        }
-        let value: f32 = total.to_scalar()?;
-        if !value.is_finite() {
-            let parts: Vec<String> = terms
-                .iter()
-                .map(|t| format!("{}={:?}", t.name, t.loss.to_scalar::<f32>().ok()))
-                .collect();
-            bail!(
-                "non-finite loss {value} at environment {} step {} (triplet {:?}, terms [{}]); \
-                 the last good checkpoint in {} is intact",
-                self.env_names()[env],
-                self.progress.global_step + 1,
-                triplet.loss.to_scalar::<f32>().ok(),
-                parts.join(", "),
-                self.dir.checkpoint().display()
-            );
-        }
-        let grads = total.backward()?;
-        self.regularization.after_backward(&grads, &self.vars)?;
-        let grad_norm = gradient_norm(&grads, &self.vars)?;
-        self.optimizer.step(&grads)?;
-        self.regularization.after_optimizer_step(&self.vars)?;
-        let miner_rank = logs::MinerRank::of(&self.miner);
-        self.miner.observe(&triplet.per_anchor);
-        self.progress.last_loss = Some(value as f64);
-        let mut losses = std::collections::BTreeMap::new();
-        losses.insert(
-            "triplet".to_string(),
-            triplet.loss.to_scalar::<f32>()? as f64,
-        );
-        for t in &terms {
-            let v = t.loss.to_scalar::<f32>()? as f64;
-            losses.insert(t.name.to_string(), t.weight * v);
-        }
+        // Disjoint fields from `parts`: names only, read if the step fails.
+        let (sequence, progress, dir) = (&self.sequence, &self.progress, &self.dir);
+        let at = || {
+            (
+                format!(
+                    "environment {} step {}",
+                    sequence.names()[env],
+                    progress.global_step + 1
+                ),
+                format!(
+                    "the last good checkpoint in {} is intact",
+                    dir.checkpoint().display()
+                ),
+            )
+        };
+        let outcome = step::optimizer_step(parts, &images, &shape, &at)?;
+        self.progress.last_loss = Some(outcome.total);
         Ok(Some(StepLog {
             images: ids.len(),
-            losses,
-            total: value as f64,
-            grad_norm,
-            miner_rank,
+            losses: outcome.losses,
+            total: outcome.total,
+            grad_norm: outcome.grad_norm,
+            miner_rank: outcome.miner_rank,
         }))
     }
 

@@ -1,0 +1,158 @@
+//! One optimizer step on the images of a sampled tuple: the part of `Trainer::train_batch`
+//! after the memory and the sampler (forward, teacher forward, triplet loss with the miner,
+//! regularizer terms, backward, hooks, SGD, miner observe). A free function over borrowed
+//! parts, so that [`crate::bench`] times this very code on random images.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use anyhow::bail;
+use candle_core::{Tensor, Var};
+use candle_nn::Optimizer;
+use viper_mining::{AnyMiner, Miner};
+use viper_models::{Mode, Model};
+use viper_regularizers::{Regularization, Regularizer, StepContext};
+
+use super::{gradient_norm, logs, triplet_loss};
+use crate::method::{TeacherMode, TripletShape};
+use crate::optim::SgdMomentum;
+
+/// What one step reads and updates, borrowed from the trainer (or the benchmark).
+pub(crate) struct StepParts<'a> {
+    pub(crate) model: &'a Model,
+    /// The previous environment's model, once one has ended.
+    pub(crate) teacher: Option<&'a Model>,
+    pub(crate) teacher_mode: TeacherMode,
+    pub(crate) vars: &'a [(String, Var)],
+    pub(crate) optimizer: &'a mut SgdMomentum,
+    pub(crate) miner: &'a mut AnyMiner,
+    pub(crate) regularization: &'a mut Regularization,
+}
+
+/// Wall-clock seconds of the phases of one step (candle runs eagerly on the CPU, so each
+/// phase's work is done when it returns).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct StepPhases {
+    /// Student forward (train mode), teacher forward, the descriptors' finiteness check.
+    pub forward: f64,
+    /// Triplet loss (the miner's choice included) and every regularizer term; RMAS/MAS take
+    /// their importance backward here.
+    pub losses: f64,
+    /// Backward of the total loss.
+    pub backward: f64,
+    /// After-backward hooks, gradient norm, SGD, after-step hooks, miner observe, the logged
+    /// loss values.
+    pub update: f64,
+}
+
+impl StepPhases {
+    /// The whole step.
+    pub fn total(&self) -> f64 {
+        self.forward + self.losses + self.backward + self.update
+    }
+}
+
+/// What a step measured (`steps.jsonl`'s fields, and its phase times).
+pub(crate) struct StepOutcome {
+    /// `triplet` and each active term's weighted loss.
+    pub(crate) losses: BTreeMap<String, f64>,
+    pub(crate) total: f64,
+    pub(crate) grad_norm: f64,
+    pub(crate) miner_rank: Option<logs::MinerRank>,
+    pub(crate) phases: StepPhases,
+}
+
+/// One optimizer step on `images`, laid out [anchors | positives | negatives] as `shape` says.
+/// `at` names the step for the error of a diverged model: (where, what is still intact).
+pub(crate) fn optimizer_step(
+    parts: StepParts<'_>,
+    images: &Tensor,
+    shape: &TripletShape,
+    at: &dyn Fn() -> (String, String),
+) -> anyhow::Result<StepOutcome> {
+    let StepParts {
+        model,
+        teacher,
+        teacher_mode,
+        vars,
+        optimizer,
+        miner,
+        regularization,
+    } = parts;
+    let t0 = Instant::now();
+    let descriptors = model.forward(images, Mode::Train)?;
+    let teacher_descriptors = match (teacher, regularization.needs_teacher()) {
+        (Some(t), true) => {
+            let mode = match teacher_mode {
+                TeacherMode::Eval => Mode::Eval,
+                TeacherMode::Train => Mode::Train,
+            };
+            Some(t.forward(images, mode)?.detach())
+        }
+        _ => None,
+    };
+    // relu(NaN) is 0 in candle, so a diverged model can still give a finite loss: check the
+    // descriptors themselves.
+    let descriptor_sum: f32 = descriptors.sum_all()?.to_scalar()?;
+    if !descriptor_sum.is_finite() {
+        let (place, intact) = at();
+        bail!("non-finite descriptors at {place} (the model diverged); {intact}");
+    }
+    let t1 = Instant::now();
+    let triplet = triplet_loss(&descriptors, shape, miner)?;
+    let ctx = StepContext {
+        descriptors: &descriptors,
+        teacher_descriptors: teacher_descriptors.as_ref(),
+        vars,
+    };
+    let terms = regularization.step_losses(&ctx)?;
+    let mut total = triplet.loss.clone();
+    if let Some(reg) = Regularization::weighted_sum(&terms)? {
+        total = (total + reg)?;
+    }
+    let value: f32 = total.to_scalar()?;
+    if !value.is_finite() {
+        let parts: Vec<String> = terms
+            .iter()
+            .map(|t| format!("{}={:?}", t.name, t.loss.to_scalar::<f32>().ok()))
+            .collect();
+        let (place, intact) = at();
+        bail!(
+            "non-finite loss {value} at {place} (triplet {:?}, terms [{}]); {intact}",
+            triplet.loss.to_scalar::<f32>().ok(),
+            parts.join(", "),
+        );
+    }
+    let t2 = Instant::now();
+    let grads = total.backward()?;
+    let t3 = Instant::now();
+    regularization.after_backward(&grads, vars)?;
+    let grad_norm = gradient_norm(&grads, vars)?;
+    optimizer.step(&grads)?;
+    regularization.after_optimizer_step(vars)?;
+    let miner_rank = logs::MinerRank::of(miner);
+    miner.observe(&triplet.per_anchor);
+    let mut losses = BTreeMap::new();
+    losses.insert(
+        "triplet".to_string(),
+        triplet.loss.to_scalar::<f32>()? as f64,
+    );
+    for t in &terms {
+        let v = t.loss.to_scalar::<f32>()? as f64;
+        losses.insert(t.name.to_string(), t.weight * v);
+    }
+    let t4 = Instant::now();
+    let secs = |a: Instant, b: Instant| (b - a).as_secs_f64();
+    Ok(StepOutcome {
+        losses,
+        total: value as f64,
+        grad_norm,
+        miner_rank,
+        phases: StepPhases {
+            forward: secs(t0, t1),
+            losses: secs(t1, t2),
+            backward: secs(t2, t3),
+            update: secs(t3, t4),
+        },
+    })
+}
