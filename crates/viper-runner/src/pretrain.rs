@@ -622,14 +622,20 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_triplet_sgd_phase_lowers_the_triplet_loss() {
+    /// `quick` GeM on a corpus of 8 places × 2 views at 32 × 48, one batch holding them all.
+    fn tiny_config() -> PretrainConfig {
         let mut c = PretrainConfig::new("quick", "gem", 0);
         c.corpus.worlds = 2;
         c.corpus.places_per_world = 4;
         c.corpus.views_per_place = 2;
         c.corpus.image_size = [32, 48];
         c.places_per_batch = 8;
+        c
+    }
+
+    #[test]
+    fn a_triplet_sgd_phase_lowers_the_triplet_loss() {
+        let mut c = tiny_config();
         // at the benchmark's 0.002 this 8-place `quick` model collapses instead (loss → 1, every
         // cosine equal; measured 0.94 → 1.00), as VIPeR GeM did on `quick` from an SGD start
         (c.steps, c.warmup, c.sgd_steps, c.sgd_lr) = (50, 5, 100, 5e-4);
@@ -647,12 +653,7 @@ mod tests {
 
     #[test]
     fn a_short_pretraining_lowers_the_loss() {
-        let mut c = PretrainConfig::new("quick", "gem", 0);
-        c.corpus.worlds = 2;
-        c.corpus.places_per_world = 4;
-        c.corpus.views_per_place = 2;
-        c.corpus.image_size = [32, 48];
-        c.places_per_batch = 8;
+        let mut c = tiny_config();
         (c.steps, c.warmup) = (100, 10);
         let (_, report) = pretrain(&c, &Device::Cpu, true).unwrap();
         let (first, last) = (report.curve[0].1, report.curve.last().unwrap().1);
