@@ -60,8 +60,8 @@ pub struct BenchStep {
     pub phases: StepPhases,
 }
 
-/// Uniform [0, 1) CHW images from a seeded generator.
-fn random_pixels(rng: &mut ChaCha8Rng, frames: usize, size: [usize; 2]) -> Vec<f32> {
+/// Uniform [0, 1) CHW images from a seeded generator (also `gpu_check`'s inputs).
+pub(crate) fn random_pixels(rng: &mut ChaCha8Rng, frames: usize, size: [usize; 2]) -> Vec<f32> {
     let unit = Uniform::new(0.0f32, 1.0).expect("0 < 1");
     (0..frames * 3 * size[0] * size[1])
         .map(|_| unit.sample(rng))

@@ -117,10 +117,7 @@ pub fn parity(
 
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9);
     let (h, w) = (profile.input_height, profile.input_width);
-    let unit = Uniform::new(0.0f32, 1.0)?;
-    let pixels: Vec<f32> = (0..batch * 3 * h * w)
-        .map(|_| unit.sample(&mut rng))
-        .collect();
+    let pixels = crate::bench::random_pixels(&mut rng, batch, [h, w]);
     let images = Tensor::from_vec(pixels, (batch, 3, h, w), &Device::Cpu)?;
     let d = a.descriptor_dim();
     let signed = Uniform::new(-1.0f32, 1.0)?;
@@ -279,11 +276,8 @@ pub fn time_step(
     let mut optimizer = SgdMomentum::new(vars, SgdConfig::heavy_ball(0.002, 0.9))?;
     let mut miner = RandomMiner::new(0);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let unit = Uniform::new(0.0f32, 1.0)?;
     let (h, w) = (profile.input_height, profile.input_width);
-    let x: Vec<f32> = (0..batch * 3 * h * w)
-        .map(|_| unit.sample(&mut rng))
-        .collect();
+    let x = crate::bench::random_pixels(&mut rng, batch, [h, w]);
     let images = Tensor::from_vec(x, (batch, 3, h, w), &Device::Cpu)?.to_device(device)?;
     device.synchronize()?;
     let mut phases: [Vec<f64>; 4] = Default::default();
