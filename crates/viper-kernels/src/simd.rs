@@ -6,10 +6,10 @@
 /// cached atomic load), else from a baseline copy. The copies compute the same values: no
 /// operation is contracted into an FMA or reordered.
 macro_rules! multiversion {
-    ($(#[$doc:meta])* fn $name:ident => $body:ident($($arg:ident: $ty:ty),* $(,)?)) => {
+    ($(#[$doc:meta])* $vis:vis fn $name:ident => $body:ident($($arg:ident: $ty:ty),* $(,)?)) => {
         $(#[$doc])*
         #[allow(clippy::too_many_arguments)]
-        fn $name<T: WithDType>($($arg: $ty),*) {
+        $vis fn $name<T: WithDType>($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx2,avx")]

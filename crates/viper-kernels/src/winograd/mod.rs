@@ -12,7 +12,9 @@
 //!   output transform, then `dg = Gᵀ dU G`, the adjoint of the filter transform.
 //!
 //! Layouts: `U` is `[16][C_out][C_in]`; a block of `nb` tiles has `V` `[16][C_in][nb]` and `M`
-//! `[16][C_out][nb]`, so every GEMM reads and writes contiguous row-major matrices. Tiles are
+//! `[16][C_out][nb]`, each row followed by [`ROW_PAD`] unused elements (the transforms run whole
+//! 16-element vector chunks past a row's end), so every GEMM reads and writes row-major
+//! matrices with row stride `nb + ROW_PAD`. Tiles are
 //! numbered image by image, then row by row; a block is a range of those numbers, small enough
 //! that its `V` and `M` stay in L2 while the 16 GEMMs run.
 
@@ -22,6 +24,9 @@ use crate::conv_kernels::{
 use crate::simd::multiversion;
 use candle_core::WithDType;
 use rayon::prelude::*;
+use transforms::{transform_input, transform_output_grad, write_output, Staging};
+
+mod transforms;
 
 /// Budget for one block's `V` + `M` (elements): 1.5 MiB of f32, within a 2 MiB L2.
 const BLOCK_ELEMS: usize = 3 << 17;
@@ -70,6 +75,9 @@ impl Tiling {
             .map(move |t0| (t0, (t0 + size).min(total)))
     }
 }
+
+/// Unused elements after every row of `V`, `M` and the transforms' staging buffers.
+const ROW_PAD: usize = 16;
 
 /// Kernels per parallel work item of the filter transforms.
 const FILTER_CHUNK: usize = 4096;
@@ -241,385 +249,11 @@ impl KernelView {
     }
 }
 
-/// `outs[k][i] = f([ins[0][i], …])[k]` for every `i`, through 16-element local arrays: the
-/// row slices all come from a few scratch buffers, and without this LLVM could not rule out
-/// their overlap and kept these loops scalar.
-#[inline(always)]
-fn lanewise<T: WithDType, const NI: usize, const NO: usize>(
-    ins: [&[T]; NI],
-    mut outs: [&mut [T]; NO],
-    f: impl Fn([T; NI]) -> [T; NO],
-) {
-    const W: usize = 16;
-    let zero = T::from_f64(0.0);
-    let n = outs.first().map_or(0, |o| o.len());
-    let full = n / W * W;
-    for start in (0..full).step_by(W) {
-        // fixed-size copies compile to vector moves
-        let a: [[T; W]; NI] =
-            std::array::from_fn(|k| ins[k][start..start + W].try_into().expect("a full chunk"));
-        let mut r = [[zero; W]; NO];
-        for i in 0..W {
-            let v = f(std::array::from_fn(|k| a[k][i]));
-            for (rk, vk) in r.iter_mut().zip(v) {
-                rk[i] = vk;
-            }
-        }
-        for (ok, rk) in outs.iter_mut().zip(&r) {
-            ok[start..start + W].copy_from_slice(rk);
-        }
-    }
-    for i in full..n {
-        let v = f(std::array::from_fn(|k| ins[k][i]));
-        for (ok, vk) in outs.iter_mut().zip(v) {
-            ok[i] = vk;
-        }
-    }
-}
-
-/// A run of tiles inside one tile row: image `j`, tile row `ty`, tile columns `tx0..tx1`,
-/// and the position of its first tile in the block.
-struct RowRun {
-    j: usize,
-    ty: usize,
-    tx0: usize,
-    tx1: usize,
-    at: usize,
-}
-
-/// The tile-row runs that make up tiles `t0..t1` of a unit, in tile order.
-fn row_runs(tiling: &Tiling, (t0, t1): (usize, usize)) -> impl Iterator<Item = RowRun> + '_ {
-    let tw = tiling.tw;
-    let rows = if t1 > t0 {
-        t0 / tw..(t1 - 1) / tw + 1
-    } else {
-        0..0
-    };
-    rows.map(move |row| {
-        let (lo, hi) = (t0.max(row * tw), t1.min((row + 1) * tw));
-        RowRun {
-            j: row / tiling.th,
-            ty: row % tiling.th,
-            tx0: lo - row * tw,
-            tx1: hi - row * tw,
-            at: lo - t0,
-        }
-    })
-}
-
-/// Row buffers of the transforms (reused across calls).
-struct Lines<T> {
-    zero_row: Vec<T>,
-    masked: Vec<T>,
-    mask_even: Vec<T>,
-    mask_odd: Vec<T>,
-    rows: Vec<T>,
-    even: Vec<T>,
-    odd: Vec<T>,
-}
-
-/// `V` of tiles `t0..t1` of a unit (`x` holds its images), as `[16][C_in][t1 − t0]`.
-///
-/// Tile `tx` of a tile row reads padded columns `2tx .. 2tx + 4` of four padded input rows.
-/// `Bᵀ·d` combines whole rows (contiguous vector work); the rows are then split into even and
-/// odd columns, so `·B` is unit-stride arithmetic whose results go straight to the 16 rows of
-/// `V`. Loops run over slices cut to one length, so they compile without bounds checks.
-#[inline(always)]
-fn transform_input_body<T: WithDType>(
-    g: &ConvGeom,
-    tiling: &Tiling,
-    (x, mask): (&[T], Option<&[T]>),
-    block: (usize, usize),
-    v: &mut Vec<T>,
-    l: &mut Lines<T>,
-) {
-    let (nb, zero) = (block.1 - block.0, T::from_f64(0.0));
-    v.resize(16 * g.c_in * nb, zero);
-    let (plane, wp, half) = (g.h * g.w, 2 * tiling.tw + 2, tiling.tw + 1);
-    l.rows.resize(4 * wp, zero);
-    l.zero_row.resize(g.w, zero);
-    l.masked.resize(4 * g.w, zero);
-    l.even.resize(4 * half, zero);
-    l.odd.resize(4 * half, zero);
-    for run in row_runs(tiling, block) {
-        let n = run.tx1 - run.tx0;
-        for c in 0..g.c_in {
-            let src = &x[(run.j * g.c_in + c) * plane..][..plane];
-            let (k0, k1) = (2 * run.tx0, 2 * run.tx1 + 2);
-            let (lo, hi) = (k0.max(1), k1.min(g.w + 1).max(k0.max(1)));
-            let len = hi - lo;
-            let input_row = |a: usize| (2 * run.ty + a).checked_sub(1).filter(|&iy| iy < g.h);
-            if let Some(y) = mask {
-                // x · [y > 0] for the columns this run reads
-                let y = &y[(run.j * g.c_in + c) * plane..][..plane];
-                for a in 0..4 {
-                    if let Some(iy) = input_row(a) {
-                        let dst = &mut l.masked[a * g.w + lo - 1..][..len];
-                        let (xs, ys) = (
-                            &src[iy * g.w + lo - 1..][..len],
-                            &y[iy * g.w + lo - 1..][..len],
-                        );
-                        for k in 0..len {
-                            dst[k] = if ys[k] > zero { xs[k] } else { zero };
-                        }
-                    }
-                }
-            }
-            // padded rows 2ty − 1 .. 2ty + 3 (a zero row outside the image); padded column k
-            // is input column k − 1
-            let row = |a: usize| match input_row(a) {
-                Some(_) if mask.is_some() => &l.masked[a * g.w..(a + 1) * g.w],
-                Some(iy) => &src[iy * g.w..(iy + 1) * g.w],
-                None => &l.zero_row[..g.w],
-            };
-            let (s0, s1, s2, s3) = (
-                &row(0)[lo - 1..][..len],
-                &row(1)[lo - 1..][..len],
-                &row(2)[lo - 1..][..len],
-                &row(3)[lo - 1..][..len],
-            );
-            let (r0, rest) = l.rows.split_at_mut(wp);
-            let (r1, rest) = rest.split_at_mut(wp);
-            let (r2, r3) = rest.split_at_mut(wp);
-            for r in [&mut *r0, &mut *r1, &mut *r2, &mut *r3] {
-                r[k0..lo].fill(zero);
-                r[hi..k1].fill(zero);
-            }
-            // Bᵀ·d over whole rows
-            let (r0, r1, r2, r3) = (
-                &mut r0[lo..][..len],
-                &mut r1[lo..][..len],
-                &mut r2[lo..][..len],
-                &mut r3[lo..][..len],
-            );
-            for k in 0..len {
-                let (d0, d1, d2, d3) = (s0[k], s1[k], s2[k], s3[k]);
-                r0[k] = d0 - d2;
-                r1[k] = d1 + d2;
-                r2[k] = d2 - d1;
-                r3[k] = d1 - d3;
-            }
-            for a in 0..4 {
-                let row = &l.rows[a * wp + k0..a * wp + k1];
-                let e = &mut l.even[a * half + run.tx0..][..n + 1];
-                let o = &mut l.odd[a * half + run.tx0..][..n + 1];
-                for ((e, o), p) in e.iter_mut().zip(o.iter_mut()).zip(row.chunks_exact(2)) {
-                    *e = p[0];
-                    *o = p[1];
-                }
-                let (e0, e1) = (&e[..n], &e[1..n + 1]);
-                let (o0, o1) = (&o[..n], &o[1..n + 1]);
-                let at = |xi: usize| (xi * g.c_in + c) * nb + run.at;
-                let (v0, rest) = v[at(4 * a)..].split_at_mut(at(4 * a + 1) - at(4 * a));
-                let (v1, rest) = rest.split_at_mut(at(4 * a + 2) - at(4 * a + 1));
-                let (v2, v3) = rest.split_at_mut(at(4 * a + 3) - at(4 * a + 2));
-                let outs = [&mut v0[..n], &mut v1[..n], &mut v2[..n], &mut v3[..n]];
-                lanewise([e0, e1, o0, o1], outs, |[e0, e1, o0, o1]| {
-                    [e0 - e1, o0 + e1, e1 - o0, o0 - o1]
-                });
-            }
-        }
-    }
-}
-
-/// `dM` of tiles `t0..t1` from the output gradient `dy` of a unit, as `[16][C_out][t1 − t0]`:
-/// each 2×2 gradient tile expanded by `A·dy·Aᵀ`, with zeros past the image edge.
-#[inline(always)]
-fn transform_output_grad_body<T: WithDType>(
-    g: &ConvGeom,
-    tiling: &Tiling,
-    (dy, mask): (&[T], Option<&[T]>),
-    block: (usize, usize),
-    dm: &mut Vec<T>,
-    l: &mut Lines<T>,
-    bias_grad: &mut [f64],
-) {
-    let (nb, zero) = (block.1 - block.0, T::from_f64(0.0));
-    dm.resize(16 * g.c_out * nb, zero);
-    let (plane, tw) = (g.ho * g.wo, tiling.tw);
-    // even/odd columns of the two output rows, then their column expansions E[r][b]
-    l.even.resize(2 * tw, zero);
-    l.odd.resize(2 * tw, zero);
-    l.mask_even.resize(tw, zero);
-    l.mask_odd.resize(tw, zero);
-    l.rows.resize(8 * tw, zero);
-    for run in row_runs(tiling, block) {
-        let n = run.tx1 - run.tx0;
-        // tiles whose second column lies inside the image
-        let full = n.min((g.wo / 2).saturating_sub(run.tx0));
-        for c in 0..g.c_out {
-            let src = &dy[(run.j * g.c_out + c) * plane..][..plane];
-            let ysrc = mask.map(|y| &y[(run.j * g.c_out + c) * plane..][..plane]);
-            let mut sum = 0.0f64;
-            for r in 0..2 {
-                let (e, o) = (&mut l.even[r * tw..][..n], &mut l.odd[r * tw..][..n]);
-                let oy = 2 * run.ty + r;
-                if oy >= g.ho {
-                    e.fill(zero);
-                    o.fill(zero);
-                    continue;
-                }
-                // even and odd columns of the row's tiles; the last tile of an odd-width row
-                // has one column
-                let split = |row: &[T], e: &mut [T], o: &mut [T]| {
-                    for ((e, o), p) in e.iter_mut().zip(o.iter_mut()).zip(row.chunks_exact(2)) {
-                        *e = p[0];
-                        *o = p[1];
-                    }
-                    if full < n {
-                        e[n - 1] = row[2 * (n - 1)];
-                        o[n - 1] = zero;
-                    }
-                };
-                let span = oy * g.wo + 2 * run.tx0..(oy + 1) * g.wo;
-                split(&src[span.clone()], e, o);
-                if let Some(y) = ysrc {
-                    // dy · [y > 0]: the ReLU backward, applied as the values are read
-                    let (ye, yo) = (&mut l.mask_even[..n], &mut l.mask_odd[..n]);
-                    split(&y[span], ye, yo);
-                    for i in 0..n {
-                        e[i] = if ye[i] > zero { e[i] } else { zero };
-                        o[i] = if yo[i] > zero { o[i] } else { zero };
-                    }
-                }
-                for i in 0..n {
-                    sum += e[i].to_f64() + o[i].to_f64();
-                }
-            }
-            bias_grad[c] += sum;
-            for r in 0..2 {
-                let (e, o) = (&l.even[r * tw..][..n], &l.odd[r * tw..][..n]);
-                let ex = &mut l.rows[4 * r * tw..][..4 * tw];
-                let (x0, rest) = ex.split_at_mut(tw);
-                let (x1, rest) = rest.split_at_mut(tw);
-                let (x2, x3) = rest.split_at_mut(tw);
-                let outs = [&mut x0[..n], &mut x1[..n], &mut x2[..n], &mut x3[..n]];
-                lanewise([e, o], outs, |[e, o]| [e, e + o, e - o, zero - o]);
-            }
-            for b in 0..4 {
-                let (c0, c1) = (&l.rows[b * tw..][..n], &l.rows[(4 + b) * tw..][..n]);
-                let at = |a: usize| ((4 * a + b) * g.c_out + c) * nb + run.at;
-                let (d0, rest) = dm[at(0)..].split_at_mut(at(1) - at(0));
-                let (d1, rest) = rest.split_at_mut(at(2) - at(1));
-                let (d2, d3) = rest.split_at_mut(at(3) - at(2));
-                let outs = [&mut d0[..n], &mut d1[..n], &mut d2[..n], &mut d3[..n]];
-                lanewise([c0, c1], outs, |[p, q]| [p, p + q, p - q, zero - q]);
-            }
-        }
-    }
-}
-
-/// Writes the outputs of tiles `t0..t1` from `M` into the unit's `y` (bias + ReLU if given):
-/// `Aᵀ·M` combines rows of `M` (contiguous over the tiles of a run), `·A` gives the even and
-/// odd output columns, which are interleaved into the two output rows.
-#[inline(always)]
-fn write_output_body<T: WithDType>(
-    g: &ConvGeom,
-    tiling: &Tiling,
-    m: &[T],
-    block: (usize, usize),
-    bias_relu: Option<&[T]>,
-    y: &mut [T],
-    l: &mut Lines<T>,
-) {
-    let (nb, zero) = (block.1 - block.0, T::from_f64(0.0));
-    let (plane, tw) = (g.ho * g.wo, tiling.tw);
-    l.rows.resize(8 * tw, zero);
-    l.even.resize(2 * tw, zero);
-    l.odd.resize(2 * tw, zero);
-    for run in row_runs(tiling, block) {
-        let n = run.tx1 - run.tx0;
-        for c in 0..g.c_out {
-            let mrow = |xi: usize| &m[(xi * g.c_out + c) * nb + run.at..][..n];
-            // S[a][b] = (Aᵀ·M)[a][b]
-            for b in 0..4 {
-                let (m0, m1, m2, m3) = (mrow(b), mrow(4 + b), mrow(8 + b), mrow(12 + b));
-                let (s0, s1) = l.rows.split_at_mut(4 * tw);
-                let outs = [&mut s0[b * tw..][..n], &mut s1[b * tw..][..n]];
-                lanewise([m0, m1, m2, m3], outs, |[m0, m1, m2, m3]| {
-                    [m0 + m1 + m2, m1 - m2 - m3]
-                });
-            }
-            for a in 0..2 {
-                let s = |b: usize| &l.rows[(4 * a + b) * tw..][..n];
-                let (s0, s1, s2, s3) = (s(0), s(1), s(2), s(3));
-                let outs = [&mut l.even[a * tw..][..n], &mut l.odd[a * tw..][..n]];
-                lanewise([s0, s1, s2, s3], outs, |[s0, s1, s2, s3]| {
-                    [s0 + s1 + s2, s1 - s2 - s3]
-                });
-            }
-            let dst = &mut y[(run.j * g.c_out + c) * plane..][..plane];
-            for a in 0..2 {
-                let oy = 2 * run.ty + a;
-                if oy >= g.ho {
-                    continue;
-                }
-                let (e, o) = (&l.even[a * tw..][..n], &l.odd[a * tw..][..n]);
-                let (lo, hi) = (2 * run.tx0, (2 * run.tx1).min(g.wo));
-                let out = &mut dst[oy * g.wo + lo..oy * g.wo + hi];
-                let mut pairs = out.chunks_exact_mut(2);
-                for ((p, &e), &o) in (&mut pairs).zip(e).zip(o) {
-                    p[0] = e;
-                    p[1] = o;
-                }
-                if let [last] = pairs.into_remainder() {
-                    *last = e[n - 1];
-                }
-                if let Some(b) = bias_relu {
-                    let bc = b[c];
-                    for v in out.iter_mut() {
-                        let t = *v + bc;
-                        *v = if t > zero { t } else { zero };
-                    }
-                }
-            }
-        }
-    }
-}
-
-multiversion! {
-    /// [`transform_input_body`] on the widest vector unit.
-    fn transform_input => transform_input_body(
-        g: &ConvGeom,
-        tiling: &Tiling,
-        x: (&[T], Option<&[T]>),
-        block: (usize, usize),
-        v: &mut Vec<T>,
-        l: &mut Lines<T>,
-    )
-}
-
-multiversion! {
-    /// [`transform_output_grad_body`] on the widest vector unit.
-    fn transform_output_grad => transform_output_grad_body(
-        g: &ConvGeom,
-        tiling: &Tiling,
-        dy: (&[T], Option<&[T]>),
-        block: (usize, usize),
-        dm: &mut Vec<T>,
-        l: &mut Lines<T>,
-        bias_grad: &mut [f64],
-    )
-}
-
-multiversion! {
-    /// [`write_output_body`] on the widest vector unit.
-    fn write_output => write_output_body(
-        g: &ConvGeom,
-        tiling: &Tiling,
-        m: &[T],
-        block: (usize, usize),
-        bias_relu: Option<&[T]>,
-        y: &mut [T],
-        l: &mut Lines<T>,
-    )
-}
-
 /// Per-worker buffers: one block's `V` and `M` (or `dM`).
 struct Scratch<T> {
     v: Vec<T>,
     m: Vec<T>,
-    lines: Lines<T>,
+    lines: Staging<T>,
 }
 
 impl<T> Default for Scratch<T> {
@@ -627,15 +261,7 @@ impl<T> Default for Scratch<T> {
         Scratch {
             v: Vec::new(),
             m: Vec::new(),
-            lines: Lines {
-                zero_row: Vec::new(),
-                masked: Vec::new(),
-                mask_even: Vec::new(),
-                mask_odd: Vec::new(),
-                rows: Vec::new(),
-                even: Vec::new(),
-                odd: Vec::new(),
-            },
+            lines: Staging::default(),
         }
     }
 }
@@ -656,22 +282,23 @@ fn forward_unit<T: WithDType>(
     let zero = T::from_f64(0.0);
     for (t0, t1) in tiling.blocks(imgs) {
         let nb = t1 - t0;
+        let nbp = nb + ROW_PAD;
         transform_input(g, tiling, x, (t0, t1), &mut s.v, &mut s.lines);
-        s.m.resize(16 * g.c_out * nb, zero);
+        s.m.resize(16 * g.c_out * nbp, zero);
         for xi in 0..16 {
             let (offset, strides) = view.operand(g, xi);
-            // SAFETY: M_ξ is [c_out, nb] and V_ξ [c_in, nb], row-major slices of the buffers
+            // SAFETY: M_ξ is [c_out, nb] and V_ξ [c_in, nb], row-major with row stride nbp, in
             // sized above; the U operand is a [c_out, c_in] matrix of `u` with these strides.
             unsafe {
                 gemm_into(
                     (g.c_out, nb, g.c_in),
-                    s.m[xi * g.c_out * nb..].as_mut_ptr(),
-                    nb,
+                    s.m[xi * g.c_out * nbp..].as_mut_ptr(),
+                    nbp,
                     false,
                     u[offset..].as_ptr(),
                     strides,
-                    s.v[xi * g.c_in * nb..].as_ptr(),
-                    (nb, 1),
+                    s.v[xi * g.c_in * nbp..].as_ptr(),
+                    (nbp, 1),
                     par,
                 )
             }
@@ -745,22 +372,22 @@ fn grad_weight_unit<T: WithDType>(
 ) {
     let imgs = dy.0.len() / (g.c_out * g.ho * g.wo);
     for (t0, t1) in tiling.blocks(imgs) {
-        let nb = t1 - t0;
+        let (nb, nbp) = (t1 - t0, t1 - t0 + ROW_PAD);
         transform_input(g, tiling, (x, None), (t0, t1), &mut s.v, &mut s.lines);
         transform_output_grad(g, tiling, dy, (t0, t1), &mut s.m, &mut s.lines, db);
         for xi in 0..16 {
-            // SAFETY: dU_ξ is [c_out, c_in]; dM_ξ [c_out, nb]; V_ξᵀ is read from the
-            // [c_in, nb] block with strides (1, nb).
+            // SAFETY: dU_ξ is [c_out, c_in]; dM_ξ [c_out, nb] with row stride nbp; V_ξᵀ is
+            // read from the [c_in, nb] block with strides (1, nbp).
             unsafe {
                 gemm_into(
                     (g.c_out, g.c_in, nb),
                     du[xi * g.c_out * g.c_in..].as_mut_ptr(),
                     g.c_in,
                     true,
-                    s.m[xi * g.c_out * nb..].as_ptr(),
-                    (nb, 1),
-                    s.v[xi * g.c_in * nb..].as_ptr(),
-                    (1, nb),
+                    s.m[xi * g.c_out * nbp..].as_ptr(),
+                    (nbp, 1),
+                    s.v[xi * g.c_in * nbp..].as_ptr(),
+                    (1, nbp),
                     par,
                 )
             }
@@ -818,9 +445,11 @@ mod tests {
             / scale
     }
 
-    /// Shapes with odd sizes, single rows/columns, batch 1, channels not a multiple of 8, and
-    /// (with 200+ tiles of 16+16 channels) several blocks per image.
+    /// Shapes with odd sizes, single rows/columns, batch 1, channels not a multiple of 8,
+    /// several images per block (5 × 3×3), and blocks that end inside a tile row (272 tiles of
+    /// 96 + 104 channels: 3 blocks of 91).
     const SHAPES: &[(usize, usize, usize, usize, usize)] = &[
+        (1, 96, 104, 33, 31),
         (1, 16, 16, 1, 1),
         (2, 17, 19, 7, 9),
         (1, 16, 23, 5, 1),
