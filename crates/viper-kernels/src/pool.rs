@@ -5,6 +5,7 @@
 //! Odd heights and widths drop the last row/column (floor mode); those inputs get zero gradient.
 
 use crate::conv::by_float_dtype;
+use crate::simd::multiversion;
 use crate::storage::contiguous_slice;
 use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType,
@@ -22,18 +23,33 @@ fn dims_nchw(layout: &Layout) -> Result<(usize, usize, usize, usize)> {
     }
 }
 
-/// Index (0–3) of the first maximum of `v`; a NaN wins, so NaNs propagate like in PyTorch.
+/// Input elements per parallel work item of the forward: a plane of a late VGG layer has
+/// 20–80 pixels, too little work for a task of its own.
+const TASK_ELEMS: usize = 1 << 14;
+
+/// One output row of the pool from input rows `r0` and `r1`: each window's first maximum
+/// (a NaN wins, so NaNs propagate like in PyTorch) and its position `0 1 / 2 3`. Written
+/// with selects rather than branches so that it compiles to vector code.
+#[inline(always)]
 #[allow(clippy::eq_op)]
-fn argmax4<T: WithDType>(v: [T; 4]) -> usize {
-    let mut best = 0;
-    for i in 1..4 {
-        let (cand, cur) = (v[i], v[best]);
-        let cur_is_nan = cur != cur;
-        if !cur_is_nan && (cand > cur || cand != cand) {
-            best = i;
+fn pool_row_body<T: WithDType>(r0: &[T], r1: &[T], y: &mut [T], idx: &mut [WindowIndex]) {
+    let windows = r0.chunks_exact(2).zip(r1.chunks_exact(2));
+    for ((top, bottom), (yo, io)) in windows.zip(y.iter_mut().zip(idx.iter_mut())) {
+        let v = [top[0], top[1], bottom[0], bottom[1]];
+        let (mut best, mut at) = (v[0], 0 as WindowIndex);
+        for (i, &cand) in v.iter().enumerate().skip(1) {
+            let take = best == best && (cand > best || cand != cand);
+            best = if take { cand } else { best };
+            at = if take { i as WindowIndex } else { at };
         }
+        *yo = best;
+        *io = at;
     }
-    best
+}
+
+multiversion! {
+    /// [`pool_row_body`] on the widest vector unit.
+    fn pool_row => pool_row_body(r0: &[T], r1: &[T], y: &mut [T], idx: &mut [WindowIndex])
 }
 
 fn pool_forward<T: WithDType>(
@@ -47,19 +63,16 @@ fn pool_forward<T: WithDType>(
     if out_plane == 0 {
         return (y, idx);
     }
-    y.par_chunks_mut(out_plane)
-        .zip(idx.par_chunks_mut(out_plane))
-        .enumerate()
-        .for_each(|(p, (yp, ip))| {
-            let xp = &x[p * h * w..(p + 1) * h * w];
-            for oy in 0..ho {
-                let r0 = &xp[2 * oy * w..(2 * oy + 1) * w];
-                let r1 = &xp[(2 * oy + 1) * w..(2 * oy + 2) * w];
-                for ox in 0..wo {
-                    let v = [r0[2 * ox], r0[2 * ox + 1], r1[2 * ox], r1[2 * ox + 1]];
-                    let i = argmax4(v);
-                    yp[oy * wo + ox] = v[i];
-                    ip[oy * wo + ox] = i as WindowIndex;
+    let planes = (TASK_ELEMS / (h * w)).max(1);
+    y.par_chunks_mut(planes * out_plane)
+        .zip(idx.par_chunks_mut(planes * out_plane))
+        .zip(x.par_chunks(planes * h * w))
+        .for_each(|((yt, it), xt)| {
+            let outs = yt.chunks_mut(out_plane).zip(it.chunks_mut(out_plane));
+            for ((yp, ip), xp) in outs.zip(xt.chunks(h * w)) {
+                for oy in 0..ho {
+                    let (r0, r1) = (&xp[2 * oy * w..][..w], &xp[(2 * oy + 1) * w..][..w]);
+                    pool_row(r0, r1, &mut yp[oy * wo..][..wo], &mut ip[oy * wo..][..wo]);
                 }
             }
         });

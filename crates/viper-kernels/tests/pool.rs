@@ -95,6 +95,34 @@ fn ties_send_the_gradient_to_the_first_maximum_only() -> Result<()> {
 }
 
 #[test]
+fn a_nan_wins_its_window_and_takes_the_gradient() -> Result<()> {
+    // windows (one row of 2×2 windows over a 2×8 input, written column pairs):
+    // [1 NaN / 3 4] → NaN at 1; [NaN 5 / NaN 7] → the first NaN, 0; [2 9 / 9 1] → first 9, 1;
+    // [0 0 / 0 NaN] → NaN at 3
+    let nan = f32::NAN;
+    let rows = [
+        [1., nan, nan, 5., 2., 9., 0., 0.],
+        [3., 4., nan, 7., 9., 1., 0., nan],
+    ];
+    let v: Vec<f32> = rows.concat();
+    let x = Var::from_tensor(&Tensor::from_vec(v, (1, 1, 2, 8), &Device::Cpu)?)?;
+    let y = max_pool2x2(&x)?;
+    let out = to_vec(&y)?;
+    assert!(
+        out[0].is_nan() && out[1].is_nan() && out[3].is_nan(),
+        "{out:?}"
+    );
+    assert_eq!(out[2], 9.0);
+    let g = y.sum_all()?.backward()?;
+    let want = [
+        [0., 1., 1., 0., 0., 1., 0., 0.],
+        [0., 0., 0., 0., 0., 0., 0., 1.],
+    ];
+    assert_eq!(to_vec(g.get(&x).expect("grad"))?, want.concat());
+    Ok(())
+}
+
+#[test]
 fn gradient_matches_finite_differences_f64() -> Result<()> {
     let dims = [2, 3, 5, 7];
     let x = var(&mut rng(31), &dims, DType::F64)?;
