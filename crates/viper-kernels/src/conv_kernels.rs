@@ -8,6 +8,8 @@
 use crate::winograd;
 use candle_core::WithDType;
 use rayon::prelude::*;
+use std::any::Any;
+use std::cell::RefCell;
 
 /// Target number of elements of one im2col tile: as many f32 as fill one core's L2 (512 Ki on
 /// a 2 MiB L2, 128 Ki on a 512 KiB one).
@@ -297,9 +299,30 @@ pub(crate) fn unit<T>(v: &[T], i: usize, len: usize) -> &[T] {
     &v[i * len..((i + 1) * len).min(v.len())]
 }
 
+/// Runs `f` with a scratch `S` kept by this thread from its previous call (a new one the
+/// first time, or while a call further up this thread's stack holds it).
+///
+/// Why: the kernels' buffers are sized by the layer, and a new one is zero-filled on first
+/// use; allocated per call, that fill ran on every convolution of every step.
+pub(crate) fn with_kept<S: Default + 'static, R>(f: impl FnOnce(&mut S) -> R) -> R {
+    thread_local! {
+        static KEPT: RefCell<Vec<Box<dyn Any>>> = const { RefCell::new(Vec::new()) };
+    }
+    let taken = KEPT.with(|kept| {
+        let mut kept = kept.borrow_mut();
+        // the last one put back: after a nested call, the outer call's
+        let at = kept.iter().rposition(|s| s.is::<S>())?;
+        kept.swap_remove(at).downcast::<S>().ok()
+    });
+    let mut scratch = taken.unwrap_or_default();
+    let result = f(&mut scratch);
+    KEPT.with(|kept| kept.borrow_mut().push(scratch));
+    result
+}
+
 /// Runs `f(i, out_i, scratch)` for each `unit_len`-element unit `out_i` of `out`: spread over
-/// the rayon pool (one scratch per worker) when `parallel`, else in turn with one scratch.
-pub(crate) fn for_each_unit<T: Send, S: Default>(
+/// the rayon pool when `parallel`, else in turn; each thread's scratch is [`with_kept`].
+pub(crate) fn for_each_unit<T: Send, S: Default + 'static>(
     out: &mut [T],
     unit_len: usize,
     parallel: bool,
@@ -308,12 +331,13 @@ pub(crate) fn for_each_unit<T: Send, S: Default>(
     if parallel {
         out.par_chunks_mut(unit_len)
             .enumerate()
-            .for_each_init(S::default, |s, (i, o)| f(i, o, s));
+            .for_each(|(i, o)| with_kept(|s| f(i, o, s)));
     } else {
-        let mut s = S::default();
-        for (i, o) in out.chunks_mut(unit_len).enumerate() {
-            f(i, o, &mut s);
-        }
+        with_kept(|s| {
+            for (i, o) in out.chunks_mut(unit_len).enumerate() {
+                f(i, o, s);
+            }
+        })
     }
 }
 
@@ -705,12 +729,37 @@ pub(crate) fn im2col_grad_weight<T: WithDType>(g: &ConvGeom, x: &[T], dy: &[T]) 
     }
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.in_image(), per * g.out_image());
-    let (dw, _) = sum_in_fixed_groups(
+    let dw = sum_in_fixed_groups(
         g.batch.div_ceil(per),
         parallel,
-        || (written_zeros(len), Scratch::default()),
-        |i, (dw, s)| grad_weight_unit(g, unit(x, i, x_len), unit(dy, i, y_len), dw, s, par),
-        |(total, _), (part, _)| total.iter_mut().zip(&part).for_each(|(a, &b)| *a += b),
+        || written_zeros(len),
+        |i, dw| {
+            with_kept(|s| grad_weight_unit(g, unit(x, i, x_len), unit(dy, i, y_len), dw, s, par))
+        },
+        |total, part| total.iter_mut().zip(&part).for_each(|(a, &b)| *a += b),
     );
     dw
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kept_scratch_is_reused_and_a_nested_call_gets_its_own() {
+        #[derive(Default)]
+        struct Probe(Vec<u32>);
+        with_kept(|p: &mut Probe| p.0.push(1));
+        with_kept(|p: &mut Probe| {
+            assert_eq!(p.0, [1], "the previous call's scratch");
+            with_kept(|q: &mut Probe| {
+                assert!(q.0.is_empty(), "the outer call holds the kept one");
+                q.0.push(9);
+            });
+            p.0.push(2);
+        });
+        with_kept(|p: &mut Probe| assert_eq!(p.0, [1, 2], "the outer call's, put back last"));
+        let other = std::thread::spawn(|| with_kept(|p: &mut Probe| p.0.len()));
+        assert_eq!(other.join().unwrap(), 0, "kept per thread");
+    }
 }

@@ -19,7 +19,7 @@
 //! that its `V` and `M` stay in L2 while the 16 GEMMs run.
 
 use crate::conv_kernels::{
-    for_each_unit, gemm_into, plan, sum_in_fixed_groups, unit, written_zeros, ConvGeom,
+    for_each_unit, gemm_into, plan, sum_in_fixed_groups, unit, with_kept, written_zeros, ConvGeom,
 };
 use crate::simd::multiversion;
 use candle_core::WithDType;
@@ -407,15 +407,15 @@ pub(crate) fn grad_weight<T: WithDType>(
     let tiling = Tiling::new(g);
     let (per, parallel, par) = plan(g);
     let (x_len, y_len) = (per * g.c_in * g.h * g.w, per * g.c_out * g.ho * g.wo);
-    let (du, db, _) = sum_in_fixed_groups(
+    let (du, db) = sum_in_fixed_groups(
         g.batch.div_ceil(per),
         parallel,
-        || (written_zeros(len), vec![0.0; g.c_out], Scratch::default()),
-        |i, (du, db, s)| {
+        || (written_zeros(len), vec![0.0; g.c_out]),
+        |i, (du, db)| {
             let dyu = (unit(dy, i, y_len), relu_out.map(|m| unit(m, i, y_len)));
-            grad_weight_unit(g, &tiling, unit(x, i, x_len), dyu, (du, db), s, par)
+            with_kept(|s| grad_weight_unit(g, &tiling, unit(x, i, x_len), dyu, (du, db), s, par))
         },
-        |(du, db, _), (part, part_db, _)| {
+        |(du, db), (part, part_db)| {
             // elementwise, so the sum order per element stays fixed
             du.par_chunks_mut(FILTER_CHUNK)
                 .zip(part.par_chunks(FILTER_CHUNK))

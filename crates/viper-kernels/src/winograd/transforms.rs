@@ -40,11 +40,9 @@ fn lanewise<T: WithDType, const NI: usize, const NO: usize>(
     let n = outs.first().map_or(0, |o| o.len());
     debug_assert!(n.is_multiple_of(W) && ins.iter().all(|i| i.len() >= n));
     for start in (0..n).step_by(W) {
-        // fixed-size copies compile to vector moves
-        let mut a = [[zero; W]; NI];
-        for (ak, ik) in a.iter_mut().zip(&ins) {
-            ak.copy_from_slice(&ik[start..start + W]);
-        }
+        // fixed-length views: the reads below need no bounds checks
+        let a: [&[T; W]; NI] =
+            std::array::from_fn(|k| ins[k][start..start + W].try_into().expect("a whole chunk"));
         let mut r = [[zero; W]; NO];
         for i in 0..W {
             let v = f(std::array::from_fn(|k| a[k][i]));
