@@ -1,14 +1,12 @@
 //! The data transforms of Winograd F(2×2, 3×3) over one block of tiles: `V = Bᵀ d B` of the
 //! input patches, `y = Aᵀ M A` of the GEMM results and `dM = A dy Aᵀ` of the output gradient.
 //!
-//! Each runs one vector loop per channel over the whole block ([`lanewise`]), not one per
-//! tile row: on the small images of the `cpu` and `quick` profiles a tile row has 2–20 tiles,
-//! and loops that short ran scalar and spent their time in setup. The input transform gets
-//! there by splitting the zero-padded input into its four row/column parity planes, each
-//! `tw + 1` wide: the 16 values of tile `(ty, tx)`'s 4×4 patch are then element
-//! `ty·(tw + 1) + tx` of a plane read at one of four shifts, so a whole block is a set of
-//! shifted slices. The loop also computes one unused tile per row (`tx = tw`) and per segment
-//! boundary, which [`compact_into`] drops.
+//! Each runs its arithmetic as one vector loop ([`lanewise`]) per channel over a whole image's
+//! part of the block (the input transform) or the whole block (the others), not one per tile
+//! row: on the small images of the `cpu` and `quick` profiles a tile row has 2–20 tiles, and
+//! loops that short ran scalar and spent their time in setup. The input transform gets there
+//! by splitting each padded input row into four column views, so that the 16 values of every
+//! tile's patch are shifted slices of eight planes (see [`transform_input_body`]).
 //!
 //! Every value is computed by the same expressions in the same order as a per-tile
 //! evaluation, so results do not depend on the block or segment layout.
@@ -41,8 +39,7 @@ fn lanewise<T: WithDType, const NI: usize, const NO: usize>(
     debug_assert!(n.is_multiple_of(W) && ins.iter().all(|i| i.len() >= n));
     for start in (0..n).step_by(W) {
         // fixed-length views: the reads below need no bounds checks
-        let a: [&[T; W]; NI] =
-            std::array::from_fn(|k| ins[k][start..start + W].try_into().expect("a whole chunk"));
+        let a: [&[T; W]; NI] = ins.map(|i| i[start..start + W].try_into().expect("a whole chunk"));
         let mut r = [[zero; W]; NO];
         for i in 0..W {
             let v = f(std::array::from_fn(|k| a[k][i]));
@@ -53,17 +50,6 @@ fn lanewise<T: WithDType, const NI: usize, const NO: usize>(
         for (ok, rk) in outs.iter_mut().zip(&r) {
             ok[start..start + W].copy_from_slice(rk);
         }
-    }
-}
-
-/// `dst[..n] = src[..n]` in whole [`W`]-element chunks: both may be written or read up to
-/// [`chunked`]`(n)`. Short rows are the common case, where a `memcpy` call would cost more
-/// than the copy.
-#[inline(always)]
-fn copy_chunks<T: WithDType>(dst: &mut [T], src: &[T], n: usize) {
-    for start in (0..n).step_by(W) {
-        let chunk: &[T; W] = src[start..start + W].try_into().expect("a whole chunk");
-        dst[start..start + W].copy_from_slice(chunk);
     }
 }
 
@@ -131,10 +117,10 @@ fn segments(tiling: &Tiling, (t0, t1): (usize, usize)) -> impl Iterator<Item = S
 
 /// Staging buffers of the transforms (reused across calls).
 pub(super) struct Staging<T> {
-    /// Input transform: the four parity planes of every segment, stacked.
+    /// Input transform: a segment's column views of its padded input rows.
     planes: Vec<T>,
-    /// Input transform: its 16 results in plane coordinates; output transforms: the
-    /// per-tile values between the GEMM rows and the image.
+    /// Input transform: one padded input row; output transforms: the per-tile values
+    /// between the GEMM rows and the image.
     staged: Vec<T>,
 }
 
@@ -147,56 +133,47 @@ impl<T> Default for Staging<T> {
     }
 }
 
-/// Where each segment of a block lies in the stacked parity planes: its first plane row, and
-/// the plane coordinate of its first tile.
-fn plane_layout(tiling: &Tiling, block: (usize, usize)) -> (Vec<(Segment, usize)>, usize) {
-    let mut rows = 0;
-    let placed = segments(tiling, block)
-        .map(|seg| {
-            let (ty0, ty1) = seg.rows(tiling.tw);
-            let first_row = rows;
-            // tile rows ty0..ty1 read plane rows ty0..=ty1
-            rows += ty1 - ty0 + 1;
-            (seg, first_row)
-        })
-        .collect();
-    (placed, rows)
-}
-
-/// Even and odd columns of one zero-padded input row (padded column `k` is input column
-/// `k − 1`): `even[k'] = x[2k' − 1]`, `odd[k'] = x[2k']`, zero outside the row. With `mask`,
-/// each value is `x · [y > 0]` (the ReLU backward of the input gradient).
+/// The four column views of one input row for the input transform: tile column `tx` reads
+/// input columns `2tx − 1 .. 2tx + 3` (zero outside the row), so view `b` holds column
+/// `2tx + b − 1` for every `tx`. With `mask`, each value is `x · [y > 0]` (the ReLU backward
+/// of the input gradient). `None` gives an all-zero row (the padding above and below).
+/// `padded` is scratch for the row with its zero borders.
 #[inline(always)]
-fn split_padded_row<T: WithDType>(x: &[T], mask: Option<&[T]>, even: &mut [T], odd: &mut [T]) {
+fn row_column_views<T: WithDType>(
+    row: Option<(&[T], Option<&[T]>)>,
+    padded: &mut [T],
+    views: [&mut [T]; 4],
+) {
     let zero = T::from_f64(0.0);
-    let pairs = x.len() / 2;
-    even[0] = zero;
-    match mask {
-        None => {
-            for (k, p) in x.chunks_exact(2).enumerate() {
-                odd[k] = p[0];
-                even[k + 1] = p[1];
-            }
+    let [v0, v1, v2, v3] = views;
+    let tw = v0.len();
+    let (v0, v1, v2, v3) = (&mut v0[..tw], &mut v1[..tw], &mut v2[..tw], &mut v3[..tw]);
+    // plain index loops: iterator chains here were left out of line, without AVX
+    let Some((x, mask)) = row else {
+        for tx in 0..tw {
+            (v0[tx], v1[tx], v2[tx], v3[tx]) = (zero, zero, zero, zero);
         }
+        return;
+    };
+    let w = x.len();
+    let p = &mut padded[..2 * tw + 2];
+    p[0] = zero;
+    match mask {
+        None => p[1..=w].copy_from_slice(x),
         Some(y) => {
-            let keep = |v: T, m: T| if m > zero { v } else { zero };
-            for (k, (p, q)) in x.chunks_exact(2).zip(y.chunks_exact(2)).enumerate() {
-                odd[k] = keep(p[0], q[0]);
-                even[k + 1] = keep(p[1], q[1]);
+            for i in 0..w {
+                p[1 + i] = if y[i] > zero { x[i] } else { zero };
             }
         }
     }
-    // at most two elements are left past the pairs (fill would call memset for them)
-    let last = x.len() - 1;
-    if !x.len().is_multiple_of(2) {
-        odd[pairs] = match mask {
-            Some(y) if y[last] <= zero => zero,
-            _ => x[last],
-        };
-        odd[pairs + 1] = zero;
-        even[pairs + 1] = zero;
-    } else {
-        odd[pairs] = zero;
+    // one or two zeros past the row's end (single writes: a fill would call memset)
+    p[w + 1] = zero;
+    if w + 2 < p.len() {
+        p[w + 2] = zero;
+    }
+    for tx in 0..tw {
+        let q = &p[2 * tx..2 * tx + 4];
+        (v0[tx], v1[tx], v2[tx], v3[tx]) = (q[0], q[1], q[2], q[3]);
     }
 }
 
@@ -226,6 +203,12 @@ fn input_tile<T: WithDType>(d: [T; 16]) -> [T; 16] {
 
 /// `V` of tiles `t0..t1` of a unit (`x` holds its images), as `[16][C_in][t1 − t0]` with
 /// padded rows; with `mask`, of `x · [mask > 0]`.
+///
+/// Per segment and channel, each padded input row is split into its four column views
+/// ([`row_column_views`]), one plane per (row parity, view), `tw` wide. Value `(a, b)` of the
+/// patch of the segment's `i`-th tile is then element `i + ⌊a/2⌋·tw` of plane
+/// `(a mod 2, b)`, counted from the segment's first tile, so one vector loop over shifted
+/// slices writes the segment's row of `V` directly.
 #[inline(always)]
 fn transform_input_body<T: WithDType>(
     g: &ConvGeom,
@@ -239,76 +222,35 @@ fn transform_input_body<T: WithDType>(
     let nbp = nb + ROW_PAD;
     v.resize(16 * g.c_in * nbp, zero);
     let (plane, tw) = (g.h * g.w, tiling.tw);
-    let half = tw + 1;
-    let (placed, plane_rows) = plane_layout(tiling, block);
-    let Some(&(last, last_row)) = placed.last() else {
-        return;
-    };
-    // plane coordinate of a segment's tile t (in its image's numbering)
-    let coord = |seg: &Segment, first_row: usize, t: usize| {
-        (first_row + t / tw - seg.s / tw) * half + t % tw
-    };
-    let (i0, i1) = (
-        coord(&placed[0].0, 0, placed[0].0.s),
-        coord(&last, last_row, last.e - 1) + 1,
-    );
-    let span = chunked(i1 - i0);
-    // a plane is read up to `span` past `i0` plus the largest shift, `half + 1`
-    let plen = (i0 + span + half + 1).max(plane_rows * half);
-    l.planes.resize(4 * plen, zero);
-    let spanp = span + ROW_PAD;
-    l.staged.resize(16 * spanp, zero);
-    for c in 0..g.c_in {
-        for &(seg, first_row) in &placed {
+    l.staged.resize(2 * tw + 2, zero);
+    for seg in segments(tiling, block) {
+        let (ty0, ty1) = seg.rows(tw);
+        // plane rows ty0..=ty1, and room for a whole last chunk read one row down
+        let plen = (ty1 - ty0 + 2) * tw + W;
+        l.planes.resize(8 * plen, zero);
+        let first = seg.s - ty0 * tw;
+        let n = chunked(seg.e - seg.s);
+        for c in 0..g.c_in {
             let k = seg.j * g.c_in + c;
             let (src, msk) = (piece(x, k, plane), mask.map(|m| piece(m, k, plane)));
-            let (ty0, ty1) = seg.rows(tw);
             for r in 0..=ty1 - ty0 {
                 for rp in 0..2 {
+                    let views = rows_mut::<T, 4>(&mut l.planes, 4 * rp * plen + r * tw, plen, tw);
                     // padded row 2(ty0 + r) + rp is input row 2(ty0 + r) + rp − 1
-                    let at = (first_row + r) * half;
-                    let (head, odd_planes) = l.planes.split_at_mut((2 * rp + 1) * plen);
-                    let even = &mut head[2 * rp * plen + at..][..half];
-                    let odd = &mut odd_planes[at..][..half];
-                    match (2 * (ty0 + r) + rp).checked_sub(1).filter(|&iy| iy < g.h) {
-                        Some(iy) => {
-                            let row = |p| piece(p, iy, g.w);
-                            split_padded_row(row(src), msk.map(row), even, odd);
-                        }
-                        None => {
-                            even.fill(zero);
-                            odd.fill(zero);
-                        }
-                    }
+                    let iy = (2 * (ty0 + r) + rp).checked_sub(1).filter(|&iy| iy < g.h);
+                    let row = |p| piece(p, iy.unwrap_or(0), g.w);
+                    let input = iy.map(|_| (row(src), msk.map(row)));
+                    row_column_views(input, &mut l.staged, views);
                 }
             }
-        }
-        // patch value (a, b) of the tile at plane coordinate i: plane (a mod 2, b mod 2)
-        // at i + ⌊a/2⌋·(tw + 1) + ⌊b/2⌋
-        let ins: [&[T]; 16] = std::array::from_fn(|p| {
-            let (a, b) = (p / 4, p % 4);
-            let at = (2 * (a % 2) + b % 2) * plen + i0 + (a / 2) * half + b / 2;
-            &l.planes[at..][..span]
-        });
-        let outs = rows_mut::<T, 16>(&mut l.staged, 0, spanp, span);
-        lanewise(ins, outs, input_tile);
-        // drop the unused tiles: copy each tile row's run into V, in increasing order so that
-        // a chunk written past a run's end is overwritten by the next run (or lands in the
-        // row padding)
-        for &(seg, first_row) in &placed {
-            let (ty0, ty1) = seg.rows(tw);
-            for ty in ty0..ty1 {
-                let (lo, n) = seg.row_span(ty, tw);
-                let from = coord(&seg, first_row, lo) - i0;
-                let to = seg.at + lo - seg.s;
-                for xi in 0..16 {
-                    copy_chunks(
-                        &mut v[(xi * g.c_in + c) * nbp + to..],
-                        &l.staged[xi * spanp + from..],
-                        n,
-                    );
-                }
-            }
+            let ins: [&[T]; 16] = std::array::from_fn(|p| {
+                let (a, b) = (p / 4, p % 4);
+                &l.planes[(4 * (a % 2) + b) * plen + first + (a / 2) * tw..][..n]
+            });
+            // a whole last chunk may run past the segment: into the next segment's tiles,
+            // written after this, or the row padding
+            let outs = rows_mut::<T, 16>(&mut v[c * nbp + seg.at..], 0, g.c_in * nbp, n);
+            lanewise(ins, outs, input_tile);
         }
     }
 }
