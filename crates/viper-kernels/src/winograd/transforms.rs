@@ -39,7 +39,11 @@ fn lanewise<T: WithDType, const NI: usize, const NO: usize>(
     debug_assert!(n.is_multiple_of(W) && ins.iter().all(|i| i.len() >= n));
     for start in (0..n).step_by(W) {
         // fixed-length views: the reads below need no bounds checks
-        let a: [&[T; W]; NI] = ins.map(|i| i[start..start + W].try_into().expect("a whole chunk"));
+        let pad = [zero; W];
+        let mut a: [&[T; W]; NI] = [&pad; NI];
+        for (ak, ik) in a.iter_mut().zip(&ins) {
+            *ak = ik[start..start + W].try_into().expect("a whole chunk");
+        }
         let mut r = [[zero; W]; NO];
         for i in 0..W {
             let v = f(std::array::from_fn(|k| a[k][i]));
@@ -388,16 +392,29 @@ fn transform_output_grad_body<T: WithDType>(
                         continue;
                     }
                     let row = oy * g.wo + 2 * tx0..(oy + 1) * g.wo;
-                    let keep = |i: usize| msk.is_none_or(|m| m[row.start + i] > zero);
                     let vals = &src[row.clone()];
-                    for k in 0..n {
-                        let (i0, i1) = (2 * k, 2 * k + 1);
-                        e[k] = if keep(i0) { vals[i0] } else { zero };
-                        o[k] = if i1 < vals.len() && keep(i1) {
-                            vals[i1]
-                        } else {
-                            zero
-                        };
+                    // tiles with both columns inside the image; an odd width leaves one
+                    // column to the last tile of the row
+                    let full = n.min(vals.len() / 2);
+                    let (e, o) = (&mut e[..n], &mut o[..n]);
+                    match msk {
+                        None => {
+                            for k in 0..full {
+                                (e[k], o[k]) = (vals[2 * k], vals[2 * k + 1]);
+                            }
+                        }
+                        Some(m) => {
+                            let ms = &m[row.clone()];
+                            let keep = |i: usize| if ms[i] > zero { vals[i] } else { zero };
+                            for k in 0..full {
+                                (e[k], o[k]) = (keep(2 * k), keep(2 * k + 1));
+                            }
+                        }
+                    }
+                    if full < n {
+                        let i = 2 * full;
+                        let kept = msk.is_none_or(|m| m[row.start + i] > zero);
+                        (e[full], o[full]) = (if kept { vals[i] } else { zero }, zero);
                     }
                     for k in 0..n {
                         sum += e[k].to_f64() + o[k].to_f64();
