@@ -24,6 +24,7 @@ mod bias;
 mod cache;
 mod conv;
 mod conv_kernels;
+pub mod elementwise;
 mod pool;
 mod simd;
 mod storage;

@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use anyhow::{anyhow, bail, Context, Result};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
+use viper_kernels::elementwise::{anchored_square_sum, running_mean, SampleMap};
 
 use crate::term::{snapshot, NamedVars, TermState};
 
@@ -81,21 +82,25 @@ impl ImportanceAnchor {
             .ok_or_else(|| anyhow!("parameter {name:?} was not present at begin_environment"))
     }
 
-    /// Running average `Ω ← (Ω·n + imp)/(n + count)`, `n += count`. `imp` holds the importance of
-    /// one step for the parameters that received a gradient; the others count as zero.
-    pub(crate) fn accumulate(&mut self, imp: BTreeMap<String, Tensor>, count: f64) -> Result<()> {
+    /// Running average `Ω ← (Ω·n + f(g))/(n + count)`, `n += count`, with `f` = `map` (|·| or
+    /// ·²) of one step's gradient `g`, for the parameters that received one; the others count
+    /// as zero. One fused pass per parameter ([`viper_kernels::elementwise::running_mean`]).
+    pub(crate) fn accumulate(
+        &mut self,
+        grads: BTreeMap<String, Tensor>,
+        map: SampleMap,
+        count: f64,
+    ) -> Result<()> {
         self.env()?;
+        if let Some(name) = grads.keys().find(|n| !self.omega_current.contains_key(*n)) {
+            bail!("parameter {name:?} was not present at begin_environment");
+        }
         let total = self.seen + count;
         for (name, omega) in self.omega_current.iter_mut() {
-            let scaled = (&*omega * self.seen)?;
-            let summed = match imp.get(name) {
-                Some(i) => (scaled + i)?,
-                None => scaled,
+            *omega = match grads.get(name) {
+                Some(g) => running_mean(omega, g, map, self.seen, count)?,
+                None => (((&*omega * self.seen)? / total)?).detach(),
             };
-            *omega = (summed / total)?.detach();
-        }
-        if let Some(name) = imp.keys().find(|n| !self.omega_current.contains_key(*n)) {
-            bail!("parameter {name:?} was not present at begin_environment");
         }
         self.seen = total;
         Ok(())
@@ -183,7 +188,7 @@ impl ImportanceAnchor {
             let omega = self.omega_old_mean.get(name).ok_or_else(|| {
                 anyhow!("parameter {name:?} has no importance from earlier environments")
             })?;
-            let term = (var.as_tensor() - star)?.sqr()?.mul(omega)?.sum_all()?;
+            let term = anchored_square_sum(var.as_tensor(), star, omega)?;
             total = Some(match total {
                 Some(t) => (t + term)?,
                 None => term,

@@ -9,6 +9,8 @@ use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use viper_kernels::elementwise::SampleMap;
+
 use crate::anchor::{get_counter, set_counter, ImportanceAnchor};
 use crate::ops::matrix_dims;
 use crate::term::{NamedVars, Regularizer, StepContext, TermState};
@@ -78,14 +80,13 @@ impl Regularizer for Ewc {
                 (2 * (b / 3)).max(1) as f64
             }
         };
-        let mut imp = BTreeMap::new();
+        let mut grad_of = BTreeMap::new();
         for (name, var) in vars {
             if let Some(g) = grads.get(var.as_tensor()) {
-                // Detached: candle's gradients carry a graph that Ω must not keep alive.
-                imp.insert(name.clone(), g.detach().sqr()?);
+                grad_of.insert(name.clone(), g.clone());
             }
         }
-        self.anchor.accumulate(imp, count)
+        self.anchor.accumulate(grad_of, SampleMap::Square, count)
     }
 
     fn limit_curvature(&mut self, max_curvature: f64) -> Result<()> {

@@ -16,6 +16,8 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use viper_kernels::elementwise::SampleMap;
+
 use crate::anchor::ImportanceAnchor;
 use crate::ops::{cosine_matrix, frobenius, matrix_dims, mean_row_norm};
 use crate::term::{NamedVars, Regularizer, StepContext, TermState};
@@ -103,20 +105,17 @@ impl Regularizer for OutputSensitivity {
         let (b, _) = matrix_dims(ctx.descriptors, "descriptors")?;
         // A separate backward of the summary only: it is not added to the loss.
         let grads = self.summary(ctx.descriptors)?.backward()?;
-        let mut imp = BTreeMap::new();
+        let mut grad_of = BTreeMap::new();
         for (name, var) in ctx.vars {
             if let Some(g) = grads.get(var.as_tensor()) {
-                // candle's gradients carry their own graph: detach, or Ω would chain every
-                // step's graph and keep it alive.
-                let g = g.detach();
-                let i = match self.mode {
-                    ImportanceMode::Abs => g.abs()?,
-                    ImportanceMode::Squared => g.sqr()?,
-                };
-                imp.insert(name.clone(), i);
+                grad_of.insert(name.clone(), g.clone());
             }
         }
-        self.anchor.accumulate(imp, b as f64)?;
+        let map = match self.mode {
+            ImportanceMode::Abs => SampleMap::Abs,
+            ImportanceMode::Squared => SampleMap::Square,
+        };
+        self.anchor.accumulate(grad_of, map, b as f64)?;
         self.anchor.penalty(ctx.vars)
     }
 

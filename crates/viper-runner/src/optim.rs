@@ -21,6 +21,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use candle_nn::Optimizer;
 use serde::{Deserialize, Serialize};
+use viper_kernels::elementwise::{heavy_ball_buffer, sub_scaled_in_place};
 
 /// Hyper-parameters of [`SgdMomentum`] (PyTorch names and defaults, except `lr`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -146,7 +147,7 @@ impl Optimizer for SgdMomentum {
             let direction = if c.momentum != 0.0 {
                 let next = match buffer.as_ref() {
                     None => grad.clone(),
-                    Some(buf) => ((buf * c.momentum)? + (&grad * (1.0 - c.dampening))?)?,
+                    Some(buf) => heavy_ball_buffer(buf, &grad, c.momentum, 1.0 - c.dampening)?,
                 };
                 // Detached copy: the buffer must not hold the step's autograd graph.
                 let next = next.detach();
@@ -160,7 +161,8 @@ impl Optimizer for SgdMomentum {
             } else {
                 grad
             };
-            var.set(&var.sub(&(direction * c.lr)?)?)?;
+            // one pass each, the same rounding as the candle ops they replace
+            sub_scaled_in_place(var, &direction, c.lr)?;
         }
         Ok(())
     }
