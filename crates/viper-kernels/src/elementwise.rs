@@ -304,11 +304,7 @@ impl InplaceOp2 for SubScaled {
             let (zero, lr) = (T::from_f64(0.0), T::from_f64(lr));
             p.par_chunks_mut(CHUNK)
                 .zip(d.par_chunks(CHUNK))
-                .for_each(|(p, d)| {
-                    p.iter_mut()
-                        .zip(d)
-                        .for_each(|(p, &d)| *p = *p - (d * lr + zero))
-                });
+                .for_each(|(p, d)| p.iter_mut().zip(d).for_each(|(p, &d)| *p -= d * lr + zero));
         }
         match dst {
             CpuStorage::F32(p) => run(
