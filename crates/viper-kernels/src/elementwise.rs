@@ -4,7 +4,7 @@
 //! Why: candle runs each of these as a chain of separate ops, and its backward pass adds more
 //! (a zero-filled tensor and an add for every operand, even for the constants θ* and Ω). For
 //! the `cpu` profile's NetVLAD projection (1 M weights) the penalty's backward alone was about
-//! 20 full passes, 12 ms a step. Each function here is one pass (the penalty's value two).
+//! 20 full passes. Each function here is one pass (the penalty's value two).
 //!
 //! **Same rounding:** every function computes, element by element, exactly the f32/f64
 //! operations of the candle chain it replaces, in the same order, including candle's
@@ -114,6 +114,15 @@ fn map_chunk3<T: Copy>(o: &mut [T], a: &[T], b: &[T], c: &[T], f: impl Fn(T, T, 
     let (a, b, c) = (&a[..n], &b[..n], &c[..n]);
     for i in 0..n {
         o[i] = f(a[i], b[i], c[i]);
+    }
+}
+
+#[inline(never)]
+fn sub_scaled_chunk<T: WithDType>(p: &mut [T], d: &[T], lr: T, zero: T) {
+    let n = p.len();
+    let d = &d[..n];
+    for i in 0..n {
+        p[i] -= d[i] * lr + zero;
     }
 }
 
@@ -304,7 +313,7 @@ impl InplaceOp2 for SubScaled {
             let (zero, lr) = (T::from_f64(0.0), T::from_f64(lr));
             p.par_chunks_mut(CHUNK)
                 .zip(d.par_chunks(CHUNK))
-                .for_each(|(p, d)| p.iter_mut().zip(d).for_each(|(p, &d)| *p -= d * lr + zero));
+                .for_each(|(p, d)| sub_scaled_chunk(p, d, lr, zero));
         }
         match dst {
             CpuStorage::F32(p) => run(
