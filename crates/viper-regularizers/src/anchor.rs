@@ -6,6 +6,7 @@
 use std::collections::BTreeMap;
 
 use anyhow::{anyhow, bail, Context, Result};
+use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use viper_kernels::elementwise::{anchored_square_sum, running_mean, SampleMap};
@@ -83,23 +84,31 @@ impl ImportanceAnchor {
     }
 
     /// Running average `Ω ← (Ω·n + f(g))/(n + count)`, `n += count`, with `f` = `map` (|·| or
-    /// ·²) of one step's gradient `g`, for the parameters that received one; the others count
-    /// as zero. One fused pass per parameter ([`viper_kernels::elementwise::running_mean`]).
+    /// ·²) of one step's gradient `g` in `grads`, for the variables of `vars` that received one;
+    /// the others count as zero. One fused pass per parameter
+    /// ([`viper_kernels::elementwise::running_mean`]).
     pub(crate) fn accumulate(
         &mut self,
-        grads: BTreeMap<String, Tensor>,
+        grads: &GradStore,
+        vars: &NamedVars,
         map: SampleMap,
         count: f64,
     ) -> Result<()> {
         self.env()?;
-        if let Some(name) = grads.keys().find(|n| !self.omega_current.contains_key(*n)) {
-            bail!("parameter {name:?} was not present at begin_environment");
+        let mut grad_of = BTreeMap::new();
+        for (name, var) in vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                if !self.omega_current.contains_key(name) {
+                    bail!("parameter {name:?} was not present at begin_environment");
+                }
+                grad_of.insert(name, g);
+            }
         }
         let total = self.seen + count;
         for (name, omega) in self.omega_current.iter_mut() {
-            *omega = match grads.get(name) {
+            *omega = match grad_of.get(name) {
                 Some(g) => running_mean(omega, g, map, self.seen, count)?,
-                None => (((&*omega * self.seen)? / total)?).detach(),
+                None => ((&*omega * self.seen)? / total)?.detach(),
             };
         }
         self.seen = total;

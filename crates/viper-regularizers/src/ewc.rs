@@ -80,13 +80,8 @@ impl Regularizer for Ewc {
                 (2 * (b / 3)).max(1) as f64
             }
         };
-        let mut grad_of = BTreeMap::new();
-        for (name, var) in vars {
-            if let Some(g) = grads.get(var.as_tensor()) {
-                grad_of.insert(name.clone(), g.clone());
-            }
-        }
-        self.anchor.accumulate(grad_of, SampleMap::Square, count)
+        self.anchor
+            .accumulate(grads, vars, SampleMap::Square, count)
     }
 
     fn limit_curvature(&mut self, max_curvature: f64) -> Result<()> {

@@ -105,17 +105,11 @@ impl Regularizer for OutputSensitivity {
         let (b, _) = matrix_dims(ctx.descriptors, "descriptors")?;
         // A separate backward of the summary only: it is not added to the loss.
         let grads = self.summary(ctx.descriptors)?.backward()?;
-        let mut grad_of = BTreeMap::new();
-        for (name, var) in ctx.vars {
-            if let Some(g) = grads.get(var.as_tensor()) {
-                grad_of.insert(name.clone(), g.clone());
-            }
-        }
         let map = match self.mode {
             ImportanceMode::Abs => SampleMap::Abs,
             ImportanceMode::Squared => SampleMap::Square,
         };
-        self.anchor.accumulate(grad_of, map, b as f64)?;
+        self.anchor.accumulate(&grads, ctx.vars, map, b as f64)?;
         self.anchor.penalty(ctx.vars)
     }
 
