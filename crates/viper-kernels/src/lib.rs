@@ -13,6 +13,10 @@
 //!   reads `dy`.
 //! * [`max_pool2x2`]: saves the argmax of each window; the backward scatters the gradient to it.
 //! * [`bias_relu`] / [`bias_add`]: the backward masks with `y > 0` and sums per channel.
+//! * [`elementwise`]: the parameter-sized passes of a step (anchoring penalty, importance
+//!   mean, heavy-ball SGD), bit for bit candle's chains.
+//! * [`normalize`] and [`vlad`]: the NetVLAD head's L2 normalisation, softmax, batch-statistics
+//!   BatchNorm and residual sum, each one op with a hand-written backward.
 //!
 //! Dispatch is invisible to callers: on the CPU with f32 or f64 the custom ops run; on any
 //! other device or dtype (e.g. the `cuda` build) the functions fall back to candle's own ops,
@@ -25,9 +29,11 @@ mod cache;
 mod conv;
 mod conv_kernels;
 pub mod elementwise;
+pub mod normalize;
 mod pool;
 mod simd;
 mod storage;
+pub mod vlad;
 mod winograd;
 
 pub use conv::ConvParams;

@@ -83,36 +83,42 @@ impl BatchNorm {
         })
     }
 
-    /// Normalise `x` (N, C).
+    /// Normalise `x` (N, C). In train mode the batch statistics come from one fused op
+    /// ([`viper_kernels::normalize::batch_norm_train`]) whose backward includes their
+    /// dependence on `x`.
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let (mean, var) = match mode {
+        match mode {
             Mode::Train => {
                 let n = x.dim(0)?;
-                let mean = x.mean_keepdim(0)?;
-                let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?;
+                let (y, mean, var) = viper_kernels::normalize::batch_norm_train(
+                    x,
+                    &self.weight,
+                    &self.bias,
+                    self.eps,
+                )?;
                 // running = (1-m)·running + m·batch (unbiased variance), no gradient.
                 let unbiased = if n > 1 {
-                    (var.detach() * (n as f64 / (n - 1) as f64))?
+                    (var * (n as f64 / (n - 1) as f64))?
                 } else {
-                    var.detach()
+                    var
                 };
                 let rm = ((self.running_mean.as_tensor() * (1.0 - self.momentum))?
-                    + (mean.detach().squeeze(0)? * self.momentum)?)?;
+                    + (mean * self.momentum)?)?;
                 let rv = ((self.running_var.as_tensor() * (1.0 - self.momentum))?
-                    + (unbiased.squeeze(0)? * self.momentum)?)?;
+                    + (unbiased * self.momentum)?)?;
                 self.running_mean.set(&rm)?;
                 self.running_var.set(&rv)?;
-                (mean, var)
+                Ok(y)
             }
-            Mode::Eval => (
-                self.running_mean.as_tensor().unsqueeze(0)?,
-                self.running_var.as_tensor().unsqueeze(0)?,
-            ),
-        };
-        let xn = x
-            .broadcast_sub(&mean)?
-            .broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        xn.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+            Mode::Eval => {
+                let mean = self.running_mean.as_tensor().unsqueeze(0)?;
+                let var = self.running_var.as_tensor().unsqueeze(0)?;
+                x.broadcast_sub(&mean)?
+                    .broadcast_div(&(var + self.eps)?.sqrt()?)?
+                    .broadcast_mul(&self.weight)?
+                    .broadcast_add(&self.bias)
+            }
+        }
     }
 }
 
@@ -142,8 +148,8 @@ impl LayerNorm {
     }
 }
 
-/// L2-normalise along `dim` with PyTorch's `F.normalize` eps 1e-12.
+/// L2-normalise along `dim` with PyTorch's `F.normalize` eps 1e-12 (one fused op on the CPU,
+/// [`viper_kernels::normalize::l2_normalize`]).
 pub fn l2_normalize(x: &Tensor, dim: usize) -> Result<Tensor> {
-    let n = x.sqr()?.sum_keepdim(dim)?.sqrt()?.maximum(1e-12)?;
-    x.broadcast_div(&n)
+    viper_kernels::normalize::l2_normalize(x, dim, 1e-12)
 }

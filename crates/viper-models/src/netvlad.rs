@@ -11,7 +11,7 @@
 
 use crate::kmeans::kmeans;
 use crate::layers::{l2_normalize, BatchNorm, Linear, Mode};
-use candle_core::{Result, Tensor, Var, D};
+use candle_core::{Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 
 /// NetVLADLoupe (PointNetVLAD), names `cluster_weights`, `cluster_weights2`,
@@ -59,14 +59,15 @@ impl NetVladLoupe {
         };
         let act = x.reshape((b * n, c))?.matmul(&self.cluster_weights)?;
         let act = self.bn1.forward(&act, mode)?.reshape((b, n, k))?;
-        let act = candle_nn::ops::softmax(&act, D::Minus1)?;
-        let a = act.sum_keepdim(1)?.broadcast_mul(&self.cluster_weights2)?; // B×C×K
-        let vlad = act
+        let act = viper_kernels::normalize::softmax_last_dim(&act)?;
+        let v = act
             .transpose(1, 2)?
             .contiguous()?
             .matmul(&x.contiguous()?)?; // B×K×C
-        let vlad = (vlad.transpose(1, 2)? - a)?; // B×C×K
-        let vlad = l2_normalize(&vlad, 1)?.contiguous()?.reshape((b, c * k))?;
+                                        // vᵀ − W₂ ⊙ Σₙ act, B×C×K
+        let vlad =
+            viper_kernels::vlad::vlad_residuals(&act, &v, &self.cluster_weights2.squeeze(0)?)?;
+        let vlad = l2_normalize(&vlad, 1)?.reshape((b, c * k))?;
         let vlad = l2_normalize(&vlad, 1)?;
         self.bn2.forward(&vlad.matmul(&self.hidden1_weights)?, mode)
     }
@@ -106,7 +107,7 @@ impl NetVladClassic {
         let x = l2_normalize(x, 2)?;
         let w = self.conv_weight.reshape((k, c))?;
         let logits = x.reshape((b * n, c))?.matmul(&w.t()?)?.reshape((b, n, k))?;
-        let a = candle_nn::ops::softmax(&logits, D::Minus1)?; // B×N×K
+        let a = viper_kernels::normalize::softmax_last_dim(&logits)?; // B×N×K
         let ax = a.transpose(1, 2)?.contiguous()?.matmul(&x.contiguous()?)?; // B×K×C
         let mass = a.sum(1)?.unsqueeze(2)?; // B×K×1
         let vlad = (ax - mass.broadcast_mul(&self.centroids.unsqueeze(0)?)?)?;
