@@ -14,6 +14,20 @@ use crate::layers::{l2_normalize, BatchNorm, Linear, Mode};
 use candle_core::{Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 
+/// Revision of the NetVLAD heads' numerics, bumped whenever their ops change a run's bits.
+/// 2: the fused normalisations, softmax, BatchNorm and residual sum of `viper_kernels`
+/// (PyTorch's formulas; 1 was candle's op chains). Run and pretraining hashes include it, so
+/// results and models cached by older code are not reused silently.
+pub const NUMERICS_REVISION: u32 = 2;
+
+/// [`NUMERICS_REVISION`] for the NetVLAD aggregators (`netvlad`, `netvlad-classic`), `None`
+/// for the others, whose hashes stay as they were.
+pub fn numerics_revision(aggregator: &str) -> Option<u32> {
+    aggregator
+        .starts_with("netvlad")
+        .then_some(NUMERICS_REVISION)
+}
+
 /// NetVLADLoupe (PointNetVLAD), names `cluster_weights`, `cluster_weights2`,
 /// `hidden1_weights`, `bn1.*`, `bn2.*`.
 pub struct NetVladLoupe {

@@ -162,6 +162,10 @@ impl PretrainConfig {
         if let Ok(p) = ModelProfile::load(&self.profile) {
             value["profile"] = serde_json::to_value(p).expect("profile serialises");
         }
+        // a NetVLAD model made by code whose head rounds differently is another model
+        if let Some(revision) = viper_models::netvlad::numerics_revision(&self.aggregator) {
+            value["head_numerics"] = revision.into();
+        }
         crate::run::canonical_hash(&value)
     }
 
@@ -581,6 +585,11 @@ mod tests {
         assert_eq!(
             &PretrainConfig::new("cpu", "gem", 0).hash()[..12],
             "c8f158e841c5"
+        );
+        // the NetVLAD model of the candle-chain head (numerics revision 1) is not reused
+        assert_ne!(
+            &PretrainConfig::new("cpu", "netvlad", 0).hash()[..12],
+            "774fe904def7"
         );
     }
 

@@ -128,7 +128,8 @@ impl RunSpec {
     /// SHA-256 (hex) of the canonical JSON of the spec (keys sorted, no whitespace). The dataset
     /// spec and model profile enter by their resolved contents (a spec file edited → new hash;
     /// the same spec by name or by path → same hash); the root and checkpoint interval are left
-    /// out, so the same data moved elsewhere keeps its runs.
+    /// out, so the same data moved elsewhere keeps its runs. NetVLAD runs also hash the head's
+    /// [`viper_models::netvlad::NUMERICS_REVISION`], so runs of older code are not reused.
     pub fn hash(&self) -> String {
         let resolved = |name: &str| match viper_datasets::DatasetSpec::resolve(name) {
             Ok(spec) => serde_json::to_value(spec).expect("spec serialises"),
@@ -151,6 +152,9 @@ impl RunSpec {
                     "profile".into(),
                     serde_json::to_value(profile).expect("profile serialises"),
                 );
+            }
+            if let Some(revision) = viper_models::netvlad::numerics_revision(&self.aggregator) {
+                map.insert("head_numerics".into(), revision.into());
             }
         }
         canonical_hash(&value)
@@ -451,6 +455,37 @@ mod tests {
             init: None,
             memory_scale: 1.0,
         }
+    }
+
+    #[test]
+    fn netvlad_runs_hash_the_head_numerics_and_gem_runs_do_not() {
+        let plain = |s: &RunSpec| {
+            let mut v = serde_json::to_value(s).unwrap();
+            let m = v.as_object_mut().unwrap();
+            m.remove("root");
+            m.remove("checkpoint_every");
+            m.insert(
+                "dataset".into(),
+                serde_json::to_value(viper_datasets::DatasetSpec::resolve(&s.dataset).unwrap())
+                    .unwrap(),
+            );
+            m.insert(
+                "profile".into(),
+                serde_json::to_value(viper_models::ModelProfile::load(&s.profile).unwrap())
+                    .unwrap(),
+            );
+            v
+        };
+        let gem = spec();
+        assert_eq!(gem.hash(), canonical_hash(&plain(&gem)));
+        let netvlad = RunSpec {
+            aggregator: "netvlad".into(),
+            ..spec()
+        };
+        let mut with_revision = plain(&netvlad);
+        with_revision["head_numerics"] = viper_models::netvlad::NUMERICS_REVISION.into();
+        assert_ne!(netvlad.hash(), canonical_hash(&plain(&netvlad)));
+        assert_eq!(netvlad.hash(), canonical_hash(&with_revision));
     }
 
     fn source(dataset: &str, root: &str) -> DatasetSource {
