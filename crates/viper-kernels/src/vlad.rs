@@ -156,34 +156,29 @@ impl CustomOp3 for VladResiduals {
             }
             Grads { da, dv, dw }
         }
-        let (b, n, k) = a.dims3()?;
+        fn tensors<T: WithDType>(
+            a: &Tensor,
+            v: &Tensor,
+            w: &Tensor,
+            grad: &Tensor,
+        ) -> Result<(Tensor, Tensor, Tensor)> {
+            let (b, n, k) = a.dims3()?;
+            let g = with_cpu_slices::<T, _, 3>(
+                [a, w, grad],
+                ["assignments", "centroids", "dr"],
+                |[a, w, dr]| run(a, w, dr, b, n, k),
+            )?;
+            let dev = a.device();
+            Ok((
+                Tensor::from_vec(g.da, a.shape(), dev)?,
+                Tensor::from_vec(g.dv, v.shape(), dev)?,
+                Tensor::from_vec(g.dw, w.shape(), dev)?,
+            ))
+        }
         let grad = grad.contiguous()?;
-        let dev = a.device();
         let (da, dv, dw) = match a.dtype() {
-            candle_core::DType::F32 => {
-                let g = with_cpu_slices::<f32, _, 3>(
-                    [a, w, &grad],
-                    ["assignments", "centroids", "dr"],
-                    |[a, w, dr]| run(a, w, dr, b, n, k),
-                )?;
-                (
-                    Tensor::from_vec(g.da, a.shape(), dev)?,
-                    Tensor::from_vec(g.dv, v.shape(), dev)?,
-                    Tensor::from_vec(g.dw, w.shape(), dev)?,
-                )
-            }
-            candle_core::DType::F64 => {
-                let g = with_cpu_slices::<f64, _, 3>(
-                    [a, w, &grad],
-                    ["assignments", "centroids", "dr"],
-                    |[a, w, dr]| run(a, w, dr, b, n, k),
-                )?;
-                (
-                    Tensor::from_vec(g.da, a.shape(), dev)?,
-                    Tensor::from_vec(g.dv, v.shape(), dev)?,
-                    Tensor::from_vec(g.dw, w.shape(), dev)?,
-                )
-            }
+            candle_core::DType::F32 => tensors::<f32>(a, v, w, &grad)?,
+            candle_core::DType::F64 => tensors::<f64>(a, v, w, &grad)?,
             other => candle_core::bail!("viper-vlad-residuals: unsupported {other:?}"),
         };
         Ok((Some(da), Some(dv), Some(dw)))
