@@ -15,7 +15,7 @@
 //! On another device or dtype, or for strided tensors, each function runs the candle chain.
 
 use candle_core::{
-    CpuStorage, CustomOp1, DType, InplaceOp2, Layout, Result, Shape, Tensor, Var, WithDType,
+    CpuStorage, CustomOp1, InplaceOp2, Layout, Result, Shape, Tensor, Var, WithDType,
 };
 use rayon::prelude::*;
 
@@ -50,23 +50,6 @@ fn fused_applies(tensors: &[&Tensor]) -> bool {
             && t.dtype() == first.dtype()
             && t.shape() == first.shape()
     })
-}
-
-/// Runs `body` with `T` the dtype of `t` (f32 or f64, checked by `fused_applies`).
-macro_rules! by_dtype {
-    ($t:expr, |$ty:ident| $body:expr) => {
-        match $t.dtype() {
-            DType::F32 => {
-                type $ty = f32;
-                $body
-            }
-            DType::F64 => {
-                type $ty = f64;
-                $body
-            }
-            other => candle_core::bail!("viper-kernels elementwise: unsupported {other:?}"),
-        }
-    };
 }
 
 /// `f(a[i], b[i])` for every element, in parallel chunks.

@@ -24,6 +24,26 @@
 //! reshape + `max` formulation whose gradient is exact).
 #![warn(missing_docs)]
 
+/// Runs `body` with the type alias `$ty` set to the Rust type of `$t`'s dtype (a tensor or a
+/// CPU storage), f32 or f64; any other dtype is an error. Shared by the custom ops' modules.
+macro_rules! by_dtype {
+    ($t:expr, |$ty:ident| $body:expr) => {
+        match $t.dtype() {
+            candle_core::DType::F32 => {
+                type $ty = f32;
+                $body
+            }
+            candle_core::DType::F64 => {
+                type $ty = f64;
+                $body
+            }
+            other => {
+                candle_core::bail!("viper-kernels: unsupported dtype {other:?} (f32/f64 only)")
+            }
+        }
+    };
+}
+
 mod bias;
 mod cache;
 mod conv;

@@ -15,6 +15,7 @@
 //! A fixed thread count still gives the same bits: each row is reduced in one fixed order,
 //! whatever thread runs it. On another device or dtype the functions run the candle chain.
 
+use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
@@ -44,23 +45,6 @@ impl Float for f64 {
     fn exp(self) -> Self {
         f64::exp(self)
     }
-}
-
-/// Runs `body` with `T` the dtype of `t` (f32 or f64, checked by the callers).
-macro_rules! by_dtype {
-    ($t:expr, |$ty:ident| $body:expr) => {
-        match $t.dtype() {
-            candle_core::DType::F32 => {
-                type $ty = f32;
-                $body
-            }
-            candle_core::DType::F64 => {
-                type $ty = f64;
-                $body
-            }
-            other => candle_core::bail!("viper-kernels normalize: unsupported {other:?}"),
-        }
-    };
 }
 
 /// Splits a tensor of `dims` around `dim` into (outer, n, inner): element (o, i, j) sits at
@@ -182,17 +166,10 @@ impl CustomOp1 for L2Normalize {
             y
         }
         let split = split_at_dim(l.dims(), self.dim);
-        let out = match s {
-            CpuStorage::F32(_) => CpuStorage::F32(run(
-                contiguous_slice::<f32>(s, l, "x")?,
-                split,
-                self.eps as f32,
-            )),
-            CpuStorage::F64(_) => {
-                CpuStorage::F64(run(contiguous_slice::<f64>(s, l, "x")?, split, self.eps))
-            }
-            _ => candle_core::bail!("viper-l2-normalize: f32/f64 only"),
-        };
+        let out = by_dtype!(s, |T| {
+            let x = contiguous_slice::<T>(s, l, "x")?;
+            T::to_cpu_storage_owned(run(x, split, T::from_f64(self.eps)))
+        });
         Ok((out, l.shape().clone()))
     }
 
@@ -308,11 +285,9 @@ impl CustomOp1 for SoftmaxLastDim {
             y
         }
         let k = *l.dims().last().expect("rank checked");
-        let out = match s {
-            CpuStorage::F32(_) => CpuStorage::F32(run(contiguous_slice::<f32>(s, l, "x")?, k)),
-            CpuStorage::F64(_) => CpuStorage::F64(run(contiguous_slice::<f64>(s, l, "x")?, k)),
-            _ => candle_core::bail!("viper-softmax-last-dim: f32/f64 only"),
-        };
+        let out = by_dtype!(s, |T| {
+            T::to_cpu_storage_owned(run(contiguous_slice::<T>(s, l, "x")?, k))
+        });
         Ok((out, l.shape().clone()))
     }
 

@@ -7,6 +7,7 @@
 //! pass that also transposes `v` to NetVLADLoupe's C-major layout, and the backward one pass
 //! per operand.
 
+use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
@@ -83,25 +84,16 @@ impl CustomOp3 for VladResiduals {
         }
         let (b, _, k) = l1.shape().dims3()?;
         let (_, _, c) = l2.shape().dims3()?;
-        let out = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(run(
-                contiguous_slice::<f32>(s1, l1, "assignments")?,
-                contiguous_slice::<f32>(s2, l2, "product")?,
-                contiguous_slice::<f32>(s3, l3, "centroids")?,
+        let out = by_dtype!(s1, |T| {
+            T::to_cpu_storage_owned(run(
+                contiguous_slice::<T>(s1, l1, "assignments")?,
+                contiguous_slice::<T>(s2, l2, "product")?,
+                contiguous_slice::<T>(s3, l3, "centroids")?,
                 b,
                 k,
                 c,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(run(
-                contiguous_slice::<f64>(s1, l1, "assignments")?,
-                contiguous_slice::<f64>(s2, l2, "product")?,
-                contiguous_slice::<f64>(s3, l3, "centroids")?,
-                b,
-                k,
-                c,
-            )),
-            _ => candle_core::bail!("viper-vlad-residuals: f32/f64 only"),
-        };
+            ))
+        });
         Ok((out, Shape::from((b, c, k))))
     }
 
@@ -176,11 +168,7 @@ impl CustomOp3 for VladResiduals {
             ))
         }
         let grad = grad.contiguous()?;
-        let (da, dv, dw) = match a.dtype() {
-            candle_core::DType::F32 => tensors::<f32>(a, v, w, &grad)?,
-            candle_core::DType::F64 => tensors::<f64>(a, v, w, &grad)?,
-            other => candle_core::bail!("viper-vlad-residuals: unsupported {other:?}"),
-        };
+        let (da, dv, dw) = by_dtype!(a, |T| tensors::<T>(a, v, w, &grad)?);
         Ok((Some(da), Some(dv), Some(dw)))
     }
 }

@@ -74,11 +74,11 @@ impl NetVladLoupe {
         let act = x.reshape((b * n, c))?.matmul(&self.cluster_weights)?;
         let act = self.bn1.forward(&act, mode)?.reshape((b, n, k))?;
         let act = viper_kernels::normalize::softmax_last_dim(&act)?;
+        // v = actᵀ x (B×K×C); then the residuals vᵀ − W₂ ⊙ Σₙ act (B×C×K)
         let v = act
             .transpose(1, 2)?
             .contiguous()?
-            .matmul(&x.contiguous()?)?; // B×K×C
-                                        // vᵀ − W₂ ⊙ Σₙ act, B×C×K
+            .matmul(&x.contiguous()?)?;
         let vlad =
             viper_kernels::vlad::vlad_residuals(&act, &v, &self.cluster_weights2.squeeze(0)?)?;
         let vlad = l2_normalize(&vlad, 1)?.reshape((b, c * k))?;
