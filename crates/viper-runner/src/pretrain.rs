@@ -84,6 +84,41 @@ pub struct PretrainConfig {
     /// before the option keep their hash (and cached models).
     #[serde(default, skip_serializing_if = "SgdObjective::is_cosface")]
     pub sgd_objective: SgdObjective,
+    /// Where the SGD phase's batches come from (see [`SgdBatches`]). Not serialised when
+    /// mixed, so the configs from before the option keep their hash.
+    #[serde(default, skip_serializing_if = "SgdBatches::is_mixed")]
+    pub sgd_batches: SgdBatches,
+}
+
+/// Which places make up a batch of the SGD phase.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SgdBatches {
+    /// `places_per_batch` places drawn from the whole corpus (as in the AdamW phase).
+    #[default]
+    Mixed,
+    /// `min(places_per_batch, places_per_world)` places of one random world: every negative
+    /// then comes from the anchor's own world, as in the benchmark, where an environment is
+    /// trained and tested alone. With mixed batches a descriptor can separate places by what
+    /// their whole world looks like, which does not help inside one unseen world.
+    OneWorld,
+}
+
+impl SgdBatches {
+    fn is_mixed(&self) -> bool {
+        *self == Self::Mixed
+    }
+}
+
+impl std::str::FromStr for SgdBatches {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "mixed" => Ok(Self::Mixed),
+            "one-world" => Ok(Self::OneWorld),
+            _ => Err(format!("unknown SGD batches {s:?} (mixed or one-world)")),
+        }
+    }
 }
 
 /// The loss of the SGD phase. CosFace is the default: the triplet phase, measured on the `cpu`
@@ -153,6 +188,7 @@ impl PretrainConfig {
             sgd_lr: 2e-3,
             sgd_momentum: 0.9,
             sgd_objective: SgdObjective::Cosface,
+            sgd_batches: SgdBatches::Mixed,
         }
     }
 
@@ -174,6 +210,10 @@ impl PretrainConfig {
         anyhow::ensure!(
             c.worlds * c.places_per_world >= self.places_per_batch && self.places_per_batch >= 2,
             "a batch needs at least 2 places and the corpus at least places_per_batch places"
+        );
+        anyhow::ensure!(
+            self.sgd_batches == SgdBatches::Mixed || c.places_per_world >= 2,
+            "one-world batches need at least 2 places per world"
         );
         anyhow::ensure!(
             (1..=c.views_per_place).contains(&self.views_per_batch),
@@ -383,7 +423,8 @@ pub fn pretrain(
         } else {
             sgd.set_learning_rate(sgd_learning_rate(config, step - config.steps));
         }
-        let places = index::sample(&mut rng, corpus.places, config.places_per_batch);
+        let one_world = !adam_phase && config.sgd_batches == SgdBatches::OneWorld;
+        let places = batch_places(config, one_world, &mut rng);
         let mut labels = Vec::new();
         let mut data =
             Vec::with_capacity(config.places_per_batch * config.views_per_batch * pixels);
@@ -440,6 +481,22 @@ pub fn pretrain(
         train_s: t1.elapsed().as_secs_f64(),
     };
     Ok((model, report))
+}
+
+/// The places of one batch: `places_per_batch` of the whole corpus, or with `one_world` up to
+/// that many of one random world (corpus places are numbered world by world).
+fn batch_places(config: &PretrainConfig, one_world: bool, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    let c = &config.corpus;
+    if one_world {
+        let world = rng.random_range(0..c.worlds);
+        let n = config.places_per_batch.min(c.places_per_world);
+        index::sample(rng, c.places_per_world, n)
+            .into_iter()
+            .map(|p| world * c.places_per_world + p)
+            .collect()
+    } else {
+        index::sample(rng, c.worlds * c.places_per_world, config.places_per_batch).into_vec()
+    }
 }
 
 /// The GeM head's last bias absorbs minus the mean corpus descriptor, so the descriptors the
@@ -629,6 +686,51 @@ mod tests {
                 grad[i]
             );
         }
+    }
+
+    #[test]
+    fn one_world_batches_hold_places_of_one_world_only() {
+        let mut c = PretrainConfig::new("quick", "gem", 0);
+        (
+            c.corpus.worlds,
+            c.corpus.places_per_world,
+            c.places_per_batch,
+        ) = (5, 4, 3);
+        c.sgd_batches = SgdBatches::OneWorld;
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut worlds_seen = std::collections::BTreeSet::new();
+        for _ in 0..200 {
+            let places = batch_places(&c, true, &mut rng);
+            assert_eq!(places.len(), 3);
+            let world = places[0] / 4;
+            assert!(places.iter().all(|p| p / 4 == world), "{places:?}");
+            let distinct: std::collections::BTreeSet<_> = places.iter().collect();
+            assert_eq!(distinct.len(), 3, "{places:?}");
+            worlds_seen.insert(world);
+        }
+        assert_eq!(worlds_seen.len(), 5, "every world is drawn");
+        // more places asked than a world has: all of them
+        c.places_per_batch = 16;
+        let mut all = batch_places(&c, true, &mut rng);
+        all.sort();
+        let w = all[0] / 4;
+        assert_eq!(all, (4 * w..4 * w + 4).collect::<Vec<_>>());
+        // mixed batches still span worlds
+        let spans = (0..50).any(|_| {
+            let p = batch_places(&c, false, &mut rng);
+            p.iter().any(|x| x / 4 != p[0] / 4)
+        });
+        assert!(spans);
+        // and the option is in the hash only when set
+        assert_ne!(c.hash(), {
+            let mut m = c.clone();
+            m.sgd_batches = SgdBatches::Mixed;
+            m.hash()
+        });
+        (c.corpus.places_per_world, c.places_per_batch) = (1, 2);
+        assert!(c.validate().is_err());
+        c.sgd_batches = SgdBatches::Mixed;
+        assert!(c.validate().is_ok());
     }
 
     /// `quick` GeM on a corpus of 8 places × 2 views at 32 × 48, one batch holding them all.

@@ -34,6 +34,10 @@ pub struct PretrainArgs {
     /// Loss of the SGD steps: cosface (the default) or triplet (the fine-tuning loss).
     #[arg(long)]
     pub sgd_objective: Option<viper_runner::pretrain::SgdObjective>,
+    /// Batches of the SGD steps: mixed (places from the whole corpus, the default) or one-world
+    /// (the places of one world, so every negative shares the anchor's world).
+    #[arg(long)]
+    pub sgd_batches: Option<viper_runner::pretrain::SgdBatches>,
     /// Peak learning rate (default: the config's).
     #[arg(long)]
     pub lr: Option<f64>,
@@ -67,6 +71,9 @@ pub fn config_of(args: &PretrainArgs) -> PretrainConfig {
     if let Some(objective) = args.sgd_objective {
         c.sgd_objective = objective;
     }
+    if let Some(batches) = args.sgd_batches {
+        c.sgd_batches = batches;
+    }
     c
 }
 
@@ -93,13 +100,14 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
     let report = pretrain_to(&config, &args.out, &device, args.quiet)?;
     let last = report.curve.last().copied().unwrap_or_default();
     println!(
-        "pretrained {} {} for {} AdamW + {} SGD ({:?}) steps ({:.0} s corpus, {:.0} s training): loss \
+        "pretrained {} {} for {} AdamW + {} SGD ({:?}, {:?} batches) steps ({:.0} s corpus, {:.0} s training): loss \
          {:.3}, batch accuracy {:.2} → {}",
         config.profile,
         config.aggregator,
         config.steps,
         config.sgd_steps,
         config.sgd_objective,
+        config.sgd_batches,
         report.render_s,
         report.train_s,
         last.1,
