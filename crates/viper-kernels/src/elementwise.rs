@@ -20,25 +20,10 @@ use candle_core::{
 use rayon::prelude::*;
 
 use crate::storage::{contiguous_slice, with_cpu_slices};
-use crate::uses_custom_kernels;
+use crate::{uses_custom_kernels, Float};
 
 /// Elements per rayon task: large enough that a task's cost dwarfs its scheduling.
 const CHUNK: usize = 1 << 15;
-
-/// The float types the passes run on, with the one method `WithDType` lacks.
-trait Real: WithDType {
-    fn abs(self) -> Self;
-}
-impl Real for f32 {
-    fn abs(self) -> Self {
-        f32::abs(self)
-    }
-}
-impl Real for f64 {
-    fn abs(self) -> Self {
-        f64::abs(self)
-    }
-}
 
 /// Whether the fused CPU pass applies: every tensor on the CPU, contiguous, of one float dtype
 /// and of one shape.
@@ -232,7 +217,7 @@ pub fn running_mean(
         let out = with_cpu_slices::<T, _, 2>([mean, sample], ["mean", "sample"], |[m, x]| {
             par_map2(m, x, move |m, x| {
                 let mapped = match map {
-                    SampleMap::Abs => Real::abs(x),
+                    SampleMap::Abs => Float::abs(x),
                     SampleMap::Square => x * x,
                 };
                 ((m * seen + zero) + mapped) * scale + zero

@@ -99,16 +99,48 @@ pub fn uses_custom_kernels(t: &Tensor) -> bool {
     matches!(t.device(), Device::Cpu) && matches!(t.dtype(), DType::F32 | DType::F64)
 }
 
+/// The float types the custom ops run on (f32, f64), with the methods `WithDType` lacks.
+pub(crate) trait Float: candle_core::WithDType + PartialOrd {
+    fn abs(self) -> Self;
+    fn sqrt(self) -> Self;
+    fn exp(self) -> Self;
+}
+
+macro_rules! impl_float {
+    ($($t:ty),*) => {$(
+        impl Float for $t {
+            fn abs(self) -> Self {
+                <$t>::abs(self)
+            }
+            fn sqrt(self) -> Self {
+                <$t>::sqrt(self)
+            }
+            fn exp(self) -> Self {
+                <$t>::exp(self)
+            }
+        }
+    )*};
+}
+impl_float!(f32, f64);
+
+/// Whether a custom op with first operand `x` runs: `x` [`uses_custom_kernels`] and every other
+/// operand has its dtype and device (otherwise the candle chain runs).
+pub(crate) fn custom_op_applies(x: &Tensor, operands: &[&Tensor]) -> bool {
+    uses_custom_kernels(x)
+        && operands
+            .iter()
+            .all(|t| t.dtype() == x.dtype() && t.device().same_device(x.device()))
+}
+
 /// 2-d convolution `x [N, C_in, H, W] ⋆ w [C_out, C_in, k_h, k_w]` (+ `bias [C_out]`), with
 /// dilation 1 and one group; differentiable in every argument.
 pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, params: ConvParams) -> Result<Tensor> {
-    let y =
-        if uses_custom_kernels(x) && w.dtype() == x.dtype() && w.device().same_device(x.device()) {
-            x.contiguous()?
-                .apply_op2(&w.contiguous()?, conv::Conv2dOp(params))?
-        } else {
-            x.conv2d(w, params.padding, params.stride, 1, 1)?
-        };
+    let y = if custom_op_applies(x, &[w]) {
+        x.contiguous()?
+            .apply_op2(&w.contiguous()?, conv::Conv2dOp(params))?
+    } else {
+        x.conv2d(w, params.padding, params.stride, 1, 1)?
+    };
     match bias {
         Some(b) => bias_add(&y, b),
         None => Ok(y),
@@ -118,8 +150,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, params: ConvParams)
 /// `relu(conv2d(x, w) + b)`: the VGG layer, fused into one custom op on the CPU (bias and
 /// ReLU applied to each GEMM tile; one ReLU-mask pass in the backward).
 pub fn conv2d_bias_relu(x: &Tensor, w: &Tensor, b: &Tensor, params: ConvParams) -> Result<Tensor> {
-    let same = |t: &Tensor| t.dtype() == x.dtype() && t.device().same_device(x.device());
-    if uses_custom_kernels(x) && same(w) && same(b) {
+    if custom_op_applies(x, &[w, b]) {
         let op = conv::Conv2dBiasReluOp(params);
         x.contiguous()?
             .apply_op3(&w.contiguous()?, &b.contiguous()?, op)
@@ -140,7 +171,7 @@ pub fn bias_add(x: &Tensor, b: &Tensor) -> Result<Tensor> {
 }
 
 fn bias_act(x: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> {
-    if uses_custom_kernels(x) && b.dtype() == x.dtype() && b.device().same_device(x.device()) {
+    if custom_op_applies(x, &[b]) {
         return x
             .contiguous()?
             .apply_op2(&b.contiguous()?, bias::BiasActOp { relu });

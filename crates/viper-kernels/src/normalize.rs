@@ -20,32 +20,10 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use crate::storage::{contiguous_slice, with_cpu_slices};
-use crate::uses_custom_kernels;
+use crate::{custom_op_applies, uses_custom_kernels, Float};
 
 /// Elements per rayon task (as in the elementwise passes).
 const CHUNK: usize = 1 << 14;
-
-/// The float operations the kernels need beyond `WithDType`.
-trait Float: WithDType + PartialOrd {
-    fn sqrt(self) -> Self;
-    fn exp(self) -> Self;
-}
-impl Float for f32 {
-    fn sqrt(self) -> Self {
-        f32::sqrt(self)
-    }
-    fn exp(self) -> Self {
-        f32::exp(self)
-    }
-}
-impl Float for f64 {
-    fn sqrt(self) -> Self {
-        f64::sqrt(self)
-    }
-    fn exp(self) -> Self {
-        f64::exp(self)
-    }
-}
 
 /// Splits a tensor of `dims` around `dim` into (outer, n, inner): element (o, i, j) sits at
 /// `(o·n + i)·inner + j`.
@@ -368,8 +346,7 @@ pub fn batch_norm_train(
     if n == 0 {
         candle_core::bail!("batch_norm_train: empty batch");
     }
-    let same = |t: &Tensor| t.dtype() == x.dtype() && t.device().same_device(x.device());
-    if !uses_custom_kernels(x) || !same(weight) || !same(bias) {
+    if !custom_op_applies(x, &[weight, bias]) {
         let mean = x.mean_keepdim(0)?;
         let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(0)?;
         let y = x

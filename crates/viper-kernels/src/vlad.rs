@@ -11,8 +11,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
+use crate::custom_op_applies;
 use crate::storage::{contiguous_slice, with_cpu_slices};
-use crate::uses_custom_kernels;
 
 /// `r[b, c, k] = v[b, k, c] − w[c, k]·Σₙ a[b, n, k]` for soft assignments `a` (B×N×K), their
 /// product with the features `v = aᵀx` (B×K×C) and centroids `w` (C×K, NetVLADLoupe's
@@ -29,8 +29,7 @@ pub fn vlad_residuals(a: &Tensor, v: &Tensor, w: &Tensor) -> Result<Tensor> {
             w.dims()
         );
     }
-    let same = |t: &Tensor| t.dtype() == a.dtype() && t.device().same_device(a.device());
-    if !uses_custom_kernels(a) || !same(v) || !same(w) {
+    if !custom_op_applies(a, &[v, w]) {
         let mass = a.sum_keepdim(1)?.broadcast_mul(&w.unsqueeze(0)?)?; // B×C×K
         return v.transpose(1, 2)? - mass;
     }
